@@ -1,0 +1,41 @@
+"""The rigid phalanx mesh type shared by every loader."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A closed triangle mesh of a distal phalanx, in its own frame, in millimetres.
+
+    Attributes:
+        vertices: ``(V, 3)`` float32 positions in the mesh frame (mm).
+        faces: ``(F, 3)`` int32 vertex indices, wound counter-clockwise seen from outside.
+        tip_index: index of the tip vertex: the point farthest along the phalanx axis.
+        length_mm: phalanx length along its axis (DIP joint to tip), mm.
+        name: a short label (``"index"``, ``"thumb"``, a file name, ...).
+
+    Built-in mesh frame: origin at the centre of the DIP-joint end, ``+x`` along the phalanx
+    toward the tip, ``+y`` toward the nail (dorsal), ``+z = x × y``.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    tip_index: int
+    length_mm: float
+    name: str = "mesh"
+
+    @property
+    def tip(self) -> np.ndarray:
+        """The tip vertex ``(3,)`` in the mesh frame."""
+        return self.vertices[self.tip_index]
+
+    def scaled(self, factor: float) -> "Mesh":
+        """The mesh uniformly scaled about its frame origin."""
+        return Mesh(
+            (self.vertices * np.float32(factor)).astype(np.float32), self.faces, self.tip_index,
+            float(self.length_mm * factor), self.name,
+        )

@@ -1,0 +1,306 @@
+"""Soft silhouettes (SoftRas semantics) rendered into a fixed-size window of a view.
+
+For pixel ``p`` and projected triangle ``j``::
+
+    D_j(p) = sigmoid(δ_j(p) · d_j(p)² / σ),   δ = +1 inside the triangle, −1 outside,
+    A(p)   = 1 − Π_j (1 − D_j(p)),
+
+with ``d`` the distance from ``p`` to the triangle's boundary and ``σ`` in px² (Liu et al.,
+"Soft Rasterizer", ICCV 2019; PyTorch3D's ``sigmoid_alpha_blend``). Both windings count, as
+with ``cull_backfaces=False``. The product is evaluated as ``−expm1(−Σ_j softplus(δ d²/σ))``,
+since ``log(1 − sigmoid(x)) = −softplus(x)``: no underflow, no ``log(0)``, no ``sqrt``.
+
+A *window* is an ``S × S`` block of view pixels whose top-left pixel centre sits at
+``origin = (u0, v0)``; window pixel ``[i, j]`` is view pixel ``(u0 + j, v0 + i)``. Cost
+scales with ``S²``, not with the image.
+
+The fast path (:func:`soft_silhouette`) splits the window into ``tile × tile`` tiles and lets
+each tile see only ``faces_per_tile`` faces, ranked by signed distance from the tile centre
+(deepest inside first). A face farther than ``cull_margin`` from every pixel of a tile
+changes ``A`` there by less than ``exp(−cull_tail)`` (< 1e-8 by default), and once one face
+contains a whole tile by more than the margin, ``A = 1`` there whatever the others do. The
+result then equals the dense reference (:func:`soft_silhouette_reference`) unless an
+unsaturated tile has more than ``faces_per_tile`` faces in reach (:func:`tile_overflow`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._camera import Camera, Z_NEAR_MM, project
+
+_EPS = 1e-12  # guards |e|² of a zero-length edge
+
+
+@dataclass(frozen=True)
+class SilhouetteSettings:
+    """How a soft silhouette is rendered.
+
+    Attributes:
+        sigma: SoftRas sharpness σ in px². 1.0 blurs the edge over about ±2 px (PyTorch3D's
+            default 1e-4 in NDC is 1.6 px² at 256 px).
+        window: side ``S`` of the rendered window in px; must be a multiple of ``tile``.
+        tile: side of the culling tiles in px.
+        faces_per_tile: faces each tile evaluates (static, for fixed shapes under jit).
+        cull_tail: a face is skipped for a tile when its contribution there is below
+            ``exp(−cull_tail)``; the margin is ``sqrt(cull_tail · σ)`` px.
+        z_near_mm: faces with a vertex nearer the camera plane than this are dropped.
+    """
+
+    sigma: float = 1.0
+    window: int = 64
+    tile: int = 8
+    faces_per_tile: int = 48
+    cull_tail: float = 20.0
+    z_near_mm: float = 1.0
+
+    def __post_init__(self):
+        if self.window % self.tile:
+            raise ValueError(f"window ({self.window}) must be a multiple of tile ({self.tile})")
+        if self.sigma <= 0:
+            raise ValueError(f"sigma must be positive, got {self.sigma}")
+
+    @property
+    def cull_margin(self) -> float:
+        return math.sqrt(self.cull_tail * self.sigma)
+
+
+def _edge_terms(px, py, tri):
+    """Signed squared distance ``δ d²`` from points to triangles.
+
+    ``px, py`` and the corner coordinates ``tri[..., k, c]`` broadcast against each other,
+    e.g. points ``(P, 1)`` against faces ``(1, K)`` give ``(P, K)``. Coordinates are kept as
+    separate arrays: XLA on CPU vectorises that several times better than a trailing axis
+    of size 2.
+    """
+    ax, ay = tri[..., 0, 0], tri[..., 0, 1]
+    bx, by = tri[..., 1, 0], tri[..., 1, 1]
+    cx, cy = tri[..., 2, 0], tri[..., 2, 1]
+
+    def edge(ox, oy, ex, ey):
+        qx, qy = px - ox, py - oy
+        inv = 1.0 / jnp.maximum(ex * ex + ey * ey, _EPS)
+        t = jnp.clip((qx * ex + qy * ey) * inv, 0.0, 1.0)
+        rx, ry = qx - t * ex, qy - t * ey
+        return rx * rx + ry * ry, ex * qy - ey * qx
+
+    d0, c0 = edge(ax, ay, bx - ax, by - ay)
+    d1, c1 = edge(bx, by, cx - bx, cy - by)
+    d2, c2 = edge(cx, cy, ax - cx, ay - cy)
+    d2min = jnp.minimum(jnp.minimum(d0, d1), d2)
+    inside = ((c0 > 0) & (c1 > 0) & (c2 > 0)) | ((c0 < 0) & (c1 < 0) & (c2 < 0))
+    return jnp.where(inside, d2min, -d2min)
+
+
+def _window_pixels(size: int, dtype) -> tuple[Float[Array, "S S"], Float[Array, "S S"]]:
+    """Window pixel centres as ``(u, v)`` grids; ``[i, j]`` is column ``j``, row ``i``."""
+    r = jnp.arange(size, dtype=dtype)
+    return jnp.meshgrid(r, r, indexing="xy")
+
+
+def _face_vertices(verts_uv, faces, depth, origin, z_near):
+    tri = verts_uv[faces] - origin  # (F, 3, 2) in window coordinates
+    valid = jnp.all(depth[faces] > z_near, axis=-1) if depth is not None else jnp.ones(faces.shape[0], bool)
+    return tri, valid
+
+
+def soft_silhouette_reference(
+    verts_uv: Float[Array, "V 2"],
+    faces: Int[Array, "F 3"],
+    origin: Float[Array, "2"],
+    settings: SilhouetteSettings = SilhouetteSettings(),
+    depth: Float[Array, "V"] | None = None,
+) -> Float[Array, "S S"]:
+    """Dense SoftRas silhouette: every pixel against every face, literally ``1 − Π(1 − D)``.
+
+    The plain formula, for checking the fast path; memory ``S² × F``.
+    """
+    tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
+    u, v = _window_pixels(settings.window, verts_uv.dtype)
+    sd2 = _edge_terms(u.reshape(-1, 1), v.reshape(-1, 1), tri[None])
+    D = jax.nn.sigmoid(sd2 / settings.sigma)
+    D = jnp.where(valid[None, :], D, 0.0)
+    A = 1.0 - jnp.prod(1.0 - D, axis=-1)
+    return A.reshape(settings.window, settings.window)
+
+
+def _tile_keys(tri, valid, settings: SilhouetteSettings):
+    """Signed distance (px, negative inside) from each tile centre to each face: ``(T, F)``.
+
+    Also returns the radius beyond which a face cannot touch the tile's pixels within the
+    cull margin, and the depth beyond which a face covering the centre saturates the tile.
+    """
+    t, n = settings.tile, settings.window // settings.tile
+    c = jnp.arange(n, dtype=tri.dtype) * t + (t - 1) / 2.0
+    cu, cv = jnp.meshgrid(c, c, indexing="xy")
+    sd2 = _edge_terms(cu.reshape(-1, 1), cv.reshape(-1, 1), tri[None])
+    signed = -jnp.sign(sd2) * jnp.sqrt(jnp.abs(sd2))
+    signed = jnp.where(valid[None], signed, jnp.inf)
+    reach = (t - 1) / math.sqrt(2.0) + settings.cull_margin
+    return signed, reach
+
+
+def _tile_selection(tri, valid, settings: SilhouetteSettings):
+    """Faces ``(T, K)`` each tile evaluates, and whether each can matter there.
+
+    Faces are ranked by signed distance from the tile centre, deepest-inside first: a face
+    that contains the whole tile by more than the margin already makes ``A = 1`` there, so
+    what is dropped when a tile is crowded is always behind such faces or far away.
+    """
+    signed, reach = _tile_keys(tri, valid, settings)
+    k = min(settings.faces_per_tile, tri.shape[0])
+    neg, idx = jax.lax.top_k(-signed, k)
+    return idx, -neg <= reach
+
+
+def tile_overflow(
+    verts_uv: Float[Array, "V 2"],
+    faces: Int[Array, "F 3"],
+    origin: Float[Array, "2"],
+    settings: SilhouetteSettings = SilhouetteSettings(),
+    depth: Float[Array, "V"] | None = None,
+) -> Int[Array, ""]:
+    """Faces the most crowded unsaturated tile drops (0: the fast path is exact to ~1e-8).
+
+    A tile is saturated when one face contains all its pixels by more than the margin.
+    """
+    tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
+    signed, reach = _tile_keys(jax.lax.stop_gradient(tri), valid, settings)
+    relevant = jnp.sum(signed <= reach, axis=1)
+    saturated = jnp.min(signed, axis=1) < -reach
+    return jnp.max(jnp.where(saturated, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
+
+
+def _closest_edge(px, py, tri):
+    """Per point-face pair: ``δ d²``, and ``∂(δ d²)/∂corner`` as six arrays (x, y per corner).
+
+    Only the nearest edge moves ``d²``: with ``r`` the offset from its closest point and
+    ``t`` the position along it, ``∂d²/∂a = −2(1 − t) r`` and ``∂d²/∂b = −2 t r``.
+    """
+    corners = [(tri[..., k, 0], tri[..., k, 1]) for k in range(3)]
+    best = None
+    cross = []
+    for k in range(3):
+        (ox, oy), (nx, ny) = corners[k], corners[(k + 1) % 3]
+        ex, ey = nx - ox, ny - oy
+        qx, qy = px - ox, py - oy
+        inv = 1.0 / jnp.maximum(ex * ex + ey * ey, _EPS)
+        t = jnp.clip((qx * ex + qy * ey) * inv, 0.0, 1.0)
+        rx, ry = qx - t * ex, qy - t * ey
+        d2 = rx * rx + ry * ry
+        cross.append(ex * qy - ey * qx)
+        if best is None:
+            best = (d2, jnp.zeros(d2.shape, jnp.int32), t, rx, ry)
+        else:
+            closer = d2 < best[0]
+            best = tuple(jnp.where(closer, new, old) for new, old in zip((d2, k, t, rx, ry), best))
+    d2, k, t, rx, ry = best
+    c0, c1, c2 = cross
+    inside = ((c0 > 0) & (c1 > 0) & (c2 > 0)) | ((c0 < 0) & (c1 < 0) & (c2 < 0))
+    sign = jnp.where(inside, 1.0, -1.0)
+    grads = []
+    for corner in range(3):
+        # Corner `corner` is the start of edge `corner` and the end of edge `corner - 1`.
+        w = jnp.where(k == corner, -(1.0 - t), 0.0) + jnp.where(k == (corner - 1) % 3, -t, 0.0)
+        grads += [2.0 * sign * w * rx, 2.0 * sign * w * ry]
+    return sign * d2, grads
+
+
+def _tile_pixels(settings: SilhouetteSettings, dtype):
+    """Pixel centres of every tile in window coordinates: ``(T, t², 1)`` each for u and v."""
+    t, n = settings.tile, settings.window // settings.tile
+    lu, lv = _window_pixels(t, dtype)
+    cu, cv = _window_pixels(n, dtype)
+    pu = lu.reshape(1, -1) + t * cu.reshape(-1, 1)
+    pv = lv.reshape(1, -1) + t * cv.reshape(-1, 1)
+    return pu[..., None], pv[..., None]
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _tiled_coverage(sel, near, settings: SilhouetteSettings):
+    """``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
+    pu, pv = _tile_pixels(settings, sel.dtype)
+    sd2 = _edge_terms(pu, pv, sel[:, None])
+    terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 / settings.sigma), 0.0)
+    return -jnp.expm1(-jnp.sum(terms, axis=-1))
+
+
+@_tiled_coverage.defjvp
+def _tiled_coverage_jvp(settings, primals, tangents):
+    # dA/d(δd²_j) = (1 − A) · sigmoid(x_j) / σ with x_j = δd²_j / σ. The per-pair
+    # coefficients depend on the primal only, so under jacfwd's 6 tangents they are
+    # computed once and contracted with each tangent by one small matmul per tile.
+    sel, near = primals
+    sel_dot = tangents[0]
+    pu, pv = _tile_pixels(settings, sel.dtype)
+    sd2, grads = _closest_edge(pu, pv, sel[:, None])
+    x = sd2 / settings.sigma
+    terms = jnp.where(near[:, None, :], jax.nn.softplus(x), 0.0)
+    A = -jnp.expm1(-jnp.sum(terms, axis=-1))
+    weight = jnp.where(near[:, None, :], jax.nn.sigmoid(x) / settings.sigma, 0.0)
+    coef = jnp.stack([weight * g for g in grads], axis=-1)  # (T, t², K, 6)
+    dsel = sel_dot.reshape(sel.shape[:2] + (6,))
+    dA = (1.0 - A) * jnp.einsum("tpkc,tkc->tp", coef, dsel)
+    return A, dA
+
+
+def soft_silhouette(
+    verts_uv: Float[Array, "V 2"],
+    faces: Int[Array, "F 3"],
+    origin: Float[Array, "2"],
+    settings: SilhouetteSettings = SilhouetteSettings(),
+    depth: Float[Array, "V"] | None = None,
+) -> Float[Array, "S S"]:
+    """Soft silhouette of projected triangles in the window at ``origin`` (fast, tiled).
+
+    Args:
+        verts_uv: projected vertices in view pixels.
+        faces: vertex indices per triangle (either winding).
+        origin: view-pixel position ``(u0, v0)`` of window pixel ``[0, 0]``.
+        settings: σ, window and culling (:class:`SilhouetteSettings`).
+        depth: optional camera depth per vertex (mm); faces touching ``z < z_near_mm`` are
+            dropped.
+
+    Returns:
+        ``A`` of shape ``(S, S)`` in ``[0, 1]``. Differentiable in ``verts_uv`` and
+        ``origin``; jit- and vmap-friendly (all shapes static).
+    """
+    t, n = settings.tile, settings.window // settings.tile
+    tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
+    idx, near = _tile_selection(jax.lax.stop_gradient(tri), valid, settings)  # (T, K)
+    A = _tiled_coverage(tri[idx], near, settings)  # (T, t²)
+    return A.reshape(n, n, t, t).transpose(0, 2, 1, 3).reshape(settings.window, settings.window)
+
+
+def render_silhouette(
+    camera: Camera,
+    vertices: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    origin: Float[Array, "2"],
+    settings: SilhouetteSettings = SilhouetteSettings(),
+) -> Float[Array, "S S"]:
+    """Project world-frame ``vertices`` through ``camera`` and render the window at ``origin``."""
+    uv, depth = project(camera, vertices)
+    return soft_silhouette(uv, faces, origin, settings, depth)
+
+
+def window_origin(center_uv: Float[Array, "2"], settings: SilhouetteSettings) -> Float[Array, "2"]:
+    """Integer window origin that centres the window on ``center_uv`` (view pixels)."""
+    return jnp.round(center_uv - (settings.window - 1) / 2.0)
+
+
+__all__ = [
+    "SilhouetteSettings",
+    "soft_silhouette",
+    "soft_silhouette_reference",
+    "tile_overflow",
+    "render_silhouette",
+    "window_origin",
+    "Z_NEAR_MM",
+]
