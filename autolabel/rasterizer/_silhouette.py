@@ -116,14 +116,15 @@ def soft_silhouette_reference(
     origin: Float[Array, "2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
     depth: Float[Array, "V"] | None = None,
+    scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
     """Dense SoftRas silhouette: every pixel against every face, literally ``1 − Π(1 − D)``.
 
-    The plain formula, for checking the fast path; memory ``S² × F``.
+    The plain formula, in view pixels, for checking the fast path; memory ``S² × F``.
     """
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
     u, v = _window_pixels(settings.window, verts_uv.dtype)
-    sd2 = _edge_terms(u.reshape(-1, 1), v.reshape(-1, 1), tri[None])
+    sd2 = _edge_terms(scale * u.reshape(-1, 1), scale * v.reshape(-1, 1), tri[None])
     D = jax.nn.sigmoid(sd2 / settings.sigma)
     D = jnp.where(valid[None, :], D, 0.0)
     A = 1.0 - jnp.prod(1.0 - D, axis=-1)
@@ -222,32 +223,33 @@ def _tile_pixels(settings: SilhouetteSettings, dtype):
     return pu[..., None], pv[..., None]
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(2,))
-def _tiled_coverage(sel, near, settings: SilhouetteSettings):
+@partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _tiled_coverage(sel, near, inv_sigma, settings: SilhouetteSettings):
     """``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
     pu, pv = _tile_pixels(settings, sel.dtype)
     sd2 = _edge_terms(pu, pv, sel[:, None])
-    terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 / settings.sigma), 0.0)
+    terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 * inv_sigma), 0.0)
     return -jnp.expm1(-jnp.sum(terms, axis=-1))
 
 
 @_tiled_coverage.defjvp
 def _tiled_coverage_jvp(settings, primals, tangents):
-    # dA/d(δd²_j) = (1 − A) · sigmoid(x_j) / σ with x_j = δd²_j / σ. The per-pair
-    # coefficients depend on the primal only, so under jacfwd's 6 tangents they are
-    # computed once and contracted with each tangent by one small matmul per tile.
-    sel, near = primals
-    sel_dot = tangents[0]
+    # dA/dx_j = (1 − A) · sigmoid(x_j) with x_j = δd²_j / σ. The per-pair coefficients
+    # depend on the primal only, so under jacfwd's 6 tangents they are computed once and
+    # contracted with each tangent by one small matmul per tile.
+    sel, near, inv_sigma = primals
+    sel_dot, _, inv_sigma_dot = tangents
     pu, pv = _tile_pixels(settings, sel.dtype)
     sd2, grads = _closest_edge(pu, pv, sel[:, None])
-    x = sd2 / settings.sigma
+    x = sd2 * inv_sigma
     terms = jnp.where(near[:, None, :], jax.nn.softplus(x), 0.0)
     A = -jnp.expm1(-jnp.sum(terms, axis=-1))
-    weight = jnp.where(near[:, None, :], jax.nn.sigmoid(x) / settings.sigma, 0.0)
+    weight = jnp.where(near[:, None, :], jax.nn.sigmoid(x), 0.0)
     coef = jnp.stack([weight * g for g in grads], axis=-1)  # (T, t², K, 6)
     dsel = sel_dot.reshape(sel.shape[:2] + (6,))
-    dA = (1.0 - A) * jnp.einsum("tpkc,tkc->tp", coef, dsel)
-    return A, dA
+    dx = inv_sigma * jnp.einsum("tpkc,tkc->tp", coef, dsel)
+    dx = dx + inv_sigma_dot * jnp.sum(weight * sd2, axis=-1)
+    return A, (1.0 - A) * dx
 
 
 def soft_silhouette(
@@ -256,6 +258,7 @@ def soft_silhouette(
     origin: Float[Array, "2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
     depth: Float[Array, "V"] | None = None,
+    scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
     """Soft silhouette of projected triangles in the window at ``origin`` (fast, tiled).
 
@@ -266,15 +269,21 @@ def soft_silhouette(
         settings: σ, window and culling (:class:`SilhouetteSettings`).
         depth: optional camera depth per vertex (mm); faces touching ``z < z_near_mm`` are
             dropped.
+        scale: window pixel pitch in view pixels (``>= 1``): window pixel ``[i, j]`` samples
+            view pixel ``origin + scale · (j, i)``, so a large silhouette fits the same
+            window. σ stays in view px².
 
     Returns:
-        ``A`` of shape ``(S, S)`` in ``[0, 1]``. Differentiable in ``verts_uv`` and
-        ``origin``; jit- and vmap-friendly (all shapes static).
+        ``A`` of shape ``(S, S)`` in ``[0, 1]``. Differentiable in ``verts_uv``, ``origin``
+        and ``scale``; jit- and vmap-friendly (all shapes static).
     """
     t, n = settings.tile, settings.window // settings.tile
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
+    tri = tri / scale
+    # The cull margin stays the scale-1 one: conservative for scale >= 1.
     idx, near = _tile_selection(jax.lax.stop_gradient(tri), valid, settings)  # (T, K)
-    A = _tiled_coverage(tri[idx], near, settings)  # (T, t²)
+    inv_sigma = jnp.asarray(scale, tri.dtype) ** 2 / settings.sigma
+    A = _tiled_coverage(tri[idx], near, inv_sigma, settings)  # (T, t²)
     return A.reshape(n, n, t, t).transpose(0, 2, 1, 3).reshape(settings.window, settings.window)
 
 
@@ -284,15 +293,18 @@ def render_silhouette(
     faces: Int[Array, "F 3"],
     origin: Float[Array, "2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
+    scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
     """Project world-frame ``vertices`` through ``camera`` and render the window at ``origin``."""
     uv, depth = project(camera, vertices)
-    return soft_silhouette(uv, faces, origin, settings, depth)
+    return soft_silhouette(uv, faces, origin, settings, depth, scale)
 
 
-def window_origin(center_uv: Float[Array, "2"], settings: SilhouetteSettings) -> Float[Array, "2"]:
+def window_origin(
+    center_uv: Float[Array, "2"], settings: SilhouetteSettings, scale: float = 1.0
+) -> Float[Array, "2"]:
     """Integer window origin that centres the window on ``center_uv`` (view pixels)."""
-    return jnp.round(center_uv - (settings.window - 1) / 2.0)
+    return jnp.round(center_uv - scale * (settings.window - 1) / 2.0)
 
 
 __all__ = [
