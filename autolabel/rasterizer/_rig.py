@@ -113,7 +113,11 @@ def rig_from_json(data: Mapping, source: str = "rig.json", required: tuple[str, 
         K = _matrix(v["K"], (3, 3), f"{where}.K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise RigError(f"{where}.K: not an intrinsic matrix (need fx, fy > 0 and last row 0 0 1)")
-        dist = np.asarray(v.get("dist", [0, 0, 0, 0, 0]), dtype=np.float64).ravel()
+        raw_dist = v.get("dist", [0, 0, 0, 0, 0])
+        try:
+            dist = np.asarray(raw_dist, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            raise RigError(f"{where}.dist: expected 4 or 5 numbers (k1 k2 p1 p2 [k3]), got {raw_dist!r}") from None
         if dist.size not in (4, 5) or not np.all(np.isfinite(dist)):
             raise RigError(f"{where}.dist: expected 4 or 5 finite coefficients (k1 k2 p1 p2 [k3]), got {dist.size}")
         R = _matrix(v["R"], (3, 3), f"{where}.R")

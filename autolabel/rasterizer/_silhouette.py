@@ -48,6 +48,9 @@ class SilhouetteSettings:
         window: side ``S`` of the rendered window in px; must be a multiple of ``tile``.
         tile: side of the culling tiles in px.
         faces_per_tile: faces each tile evaluates (static, for fixed shapes under jit).
+            With the defaults and the built-in 260-face phalanges at ≥ 2 px/mm, σ = 1, the
+            fast path differs from the dense reference by at most 2e-4 (measured end-on
+            at 2 px/mm, the most crowded case; < 1e-6 from 2.5 px/mm, or with 64 faces).
         cull_tail: a face is skipped for a tile when its contribution there is below
             ``exp(−cull_tail)``; the margin is ``sqrt(cull_tail · σ)`` px.
         z_near_mm: faces with a vertex nearer the camera plane than this are dropped.
@@ -55,9 +58,9 @@ class SilhouetteSettings:
 
     sigma: float = 1.0
     window: int = 64
-    tile: int = 8
+    tile: int = 4
     faces_per_tile: int = 48
-    cull_tail: float = 20.0
+    cull_tail: float = 16.0
     z_near_mm: float = 1.0
 
     def __post_init__(self):
@@ -105,9 +108,16 @@ def _window_pixels(size: int, dtype) -> tuple[Float[Array, "S S"], Float[Array, 
 
 
 def _face_vertices(verts_uv, faces, depth, origin, z_near):
-    tri = verts_uv[faces] - origin  # (F, 3, 2) in window coordinates
-    valid = jnp.all(depth[faces] > z_near, axis=-1) if depth is not None else jnp.ones(faces.shape[0], bool)
-    return tri, valid
+    """Triangles ``(F, 3, 2)`` in window coordinates and which faces are in front of the camera.
+
+    Dropped faces are moved far off so that their (possibly ~1e30 px, behind a distorting
+    camera) coordinates never reach the arithmetic, where 0 · inf would poison gradients.
+    """
+    tri = verts_uv[faces] - origin
+    if depth is None:
+        return tri, jnp.ones(faces.shape[0], bool)
+    valid = jnp.all(depth[faces] > z_near, axis=-1)
+    return jnp.where(valid[:, None, None], tri, jnp.asarray(-1e6, tri.dtype)), valid
 
 
 def soft_silhouette_reference(
@@ -166,12 +176,14 @@ def tile_overflow(
     origin: Float[Array, "2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
     depth: Float[Array, "V"] | None = None,
+    scale: Float[Array, ""] | float = 1.0,
 ) -> Int[Array, ""]:
     """Faces the most crowded unsaturated tile drops (0: the fast path is exact to ~1e-8).
 
     A tile is saturated when one face contains all its pixels by more than the margin.
     """
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
+    tri = tri / scale
     signed, reach = _tile_keys(jax.lax.stop_gradient(tri), valid, settings)
     relevant = jnp.sum(signed <= reach, axis=1)
     saturated = jnp.min(signed, axis=1) < -reach
