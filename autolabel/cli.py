@@ -1,0 +1,209 @@
+"""``autolabel`` command line: parses arguments and calls the package; nothing else.
+
+Errors in the input (a bad rig, a missing file, an existing output) print one line naming
+the file and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def _enable_compilation_cache() -> None:
+    """Persist XLA compilations between runs (a new process then skips most compile time)."""
+    import jax
+
+    cache = os.environ.get("AUTOLABEL_CACHE") or str(Path.home() / ".cache" / "autolabel" / "jax")
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _label_settings(args):
+    import dataclasses
+
+    from .fit import FitSettings
+    from .label import LabelSettings
+
+    fit = FitSettings(solver=args.solver, lanes=args.lanes)
+    return dataclasses.replace(LabelSettings(), fit=fit)
+
+
+def cmd_label(args) -> int:
+    from .label import label_sessions
+    from .meshes import load_mesh
+
+    mesh = None
+    if args.mesh:
+        if args.tip_vertex is None:
+            raise ValueError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
+        mesh = load_mesh(args.mesh, args.tip_vertex)
+    rep = label_sessions(
+        args.sessions, args.out, _label_settings(args), mesh=mesh, hand=args.hand, digit=args.digit,
+        resume=args.resume, progress=not args.quiet,
+    )
+    print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
+          f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    rep = run_demo(args.out, n_frames=args.frames, noise=not args.clean, progress=not args.quiet)
+    print(rep.summary())
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from . import synth
+
+    noise = synth.MaskNoise() if args.noise else None
+    tr = synth.make_session(args.out, args.hand, args.digit, args.motion, args.frames, noise=noise,
+                            seed=args.seed, rgb=not args.no_rgb, no_finger_frames=args.no_finger_frames)
+    print(f"{tr.path}: {len(tr.stems)} frames ({args.hand} {args.digit}, {args.motion}); ground truth in truth.npz")
+    return 0
+
+
+def cmd_preprocess(args) -> int:
+    from .preprocess import preprocess_session
+
+    rep = preprocess_session(args.session, args.rig)
+    print(f"{args.session}: {len(rep.written)} frames written, {rep.skipped} already there, {len(rep.failures)} unreadable")
+    for f in rep.failures:
+        print(f"  {f}", file=sys.stderr)
+    return 0 if rep.ok else 1
+
+
+def cmd_calibrate(args) -> int:
+    from .calibrate import calibrate_folder, generate_patterns
+
+    if args.patterns:
+        paths = generate_patterns(args.folder)
+        print("\n".join(f"{k}: {v}" for k, v in paths.items()))
+        return 0
+    out = args.out or str(Path(args.folder) / "rig.json")
+    rig, report = calibrate_folder(args.folder, out)
+    for view, r in report.items() if isinstance(report, dict) else []:
+        if isinstance(r, dict):
+            figs = {k: r[k] for k in ("rms_px", "coverage", "marker_rms_px") if k in r}
+            print(f"{view}: {figs}")
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .datasets import export_npz, export_parquet
+
+    if args.format == "npz":
+        out = export_npz(args.dataset, args.out or str(Path(args.dataset).with_suffix(".npz")))
+    else:
+        out = export_parquet(args.dataset, args.out or str(Path(args.dataset).with_name(Path(args.dataset).stem + "-export.parquet")),
+                             images=args.images)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from .inspect import inspect_dataset
+
+    frames = args.frames.split(",") if args.frames else None
+    index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst)
+    print(f"wrote {index}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autolabel", description="3D fingertip labels from two-mirror phone footage.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("label", help="label sessions into a dataset",
+                       description="Reads SESSION/rig.json, session.json, frames/ or views/{rear,top}/, optional "
+                                   "masks/{rear,top}/; writes DATASET.parquet/ (one part file per finished chunk, "
+                                   "refined masks under _masks/). Crash-safe; --resume continues.")
+    s.add_argument("sessions", nargs="+", help="session folders")
+    s.add_argument("--out", required=True, help="dataset directory to write (DATASET.parquet)")
+    s.add_argument("--mesh", help="phalanx mesh file (PLY/OBJ/STL/GLB) instead of the built-in one")
+    s.add_argument("--tip-vertex", type=int, help="index of the tip vertex of --mesh")
+    s.add_argument("--hand", choices=("left", "right"), help="override session.json")
+    s.add_argument("--digit", choices=("thumb", "index"), help="override session.json")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted run into --out")
+    s.add_argument("--solver", default="lm", choices=("lm", "gn", "bfgs", "gd"))
+    s.add_argument("--lanes", type=int, default=1, help="chunks solved side by side (vmap); >1 pays off on a GPU")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.set_defaults(func=cmd_label)
+
+    s = sub.add_parser("demo", help="label the built-in synthetic session and report its accuracy",
+                       description="Writes OUT/session (synthetic capture), OUT/demo.parquet (dataset), "
+                                   "OUT/overlay.png and OUT/inspect/index.html; prints accuracy vs ground truth.")
+    s.add_argument("--out", default="autolabel-demo")
+    s.add_argument("--frames", type=int, default=48)
+    s.add_argument("--clean", action="store_true", help="masks without segmentation noise")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("synth", help="write a synthetic session with ground truth",
+                       description="Writes OUT/rig.json, session.json, views/, masks/ and truth.npz.")
+    s.add_argument("out")
+    s.add_argument("--hand", default="right", choices=("left", "right"))
+    s.add_argument("--digit", default="index", choices=("thumb", "index"))
+    s.add_argument("--motion", default="tap", choices=("tap", "hover", "drag"))
+    s.add_argument("--frames", type=int, default=48)
+    s.add_argument("--noise", action="store_true", help="corrupt the masks like a segmenter would")
+    s.add_argument("--no-finger-frames", type=int, default=2)
+    s.add_argument("--no-rgb", action="store_true", help="masks only")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("preprocess", help="crop and un-mirror raw frames into views",
+                       description="Reads SESSION/frames/ (images or one video) and the rig's ROIs; writes "
+                                   "SESSION/views/{rear,top}/<frame stem>.png (resumes).")
+    s.add_argument("session")
+    s.add_argument("--rig", help="rig.json (default SESSION/rig.json)")
+    s.set_defaults(func=cmd_preprocess)
+
+    s = sub.add_parser("calibrate", help="calibrate the virtual cameras from ChArUco and screen-marker images",
+                       description="Reads FOLDER/{rear,top}/board_*.png and FOLDER/{rear,top}/screen.png; writes "
+                                   "rig.json. With --patterns, writes the printable board and the screen marker image.")
+    s.add_argument("folder")
+    s.add_argument("--out", help="rig.json to write (default FOLDER/rig.json)")
+    s.add_argument("--patterns", action="store_true", help="write the calibration patterns into FOLDER instead")
+    s.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser("export", help="export a dataset to one npz or parquet file",
+                       description="Reads DATASET.parquet/ and the sessions' views; writes one .npz "
+                                   "(images, masks, poses, class) or one .parquet (images embedded as PNG or by path).")
+    s.add_argument("dataset")
+    s.add_argument("--format", choices=("npz", "parquet"), default="npz")
+    s.add_argument("--images", choices=("embed", "path", "none"), default="embed")
+    s.add_argument("--out")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("inspect", help="contact sheets, plots and an HTML page of a dataset's fits",
+                       description="Reads DATASET.parquet/ and the sessions' views; writes OUT/index.html and PNGs.")
+    s.add_argument("dataset")
+    s.add_argument("--out", required=True)
+    s.add_argument("--frames", help="comma-separated frame stems (default: the worst fits)")
+    s.add_argument("--worst", type=int, default=12)
+    s.set_defaults(func=cmd_inspect)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    _enable_compilation_cache()
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        # Input errors (RigError, SessionError, MaskError, DatasetError, ... are ValueErrors).
+        print(f"autolabel {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"autolabel {args.command}: interrupted; finished chunks are kept (rerun with --resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

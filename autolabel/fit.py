@@ -1,0 +1,383 @@
+"""Per-frame 6-DoF pose fits: optimistix solves of the paper's loss, warm-started in time.
+
+Each frame's unknown is a tangent ``δ = (δω, δt)`` around a start pose, applied by
+:meth:`autolabel.rasterizer.Pose.retract` about the mesh's tip vertex, so rotation and
+translation stay decoupled and the 6 unknowns are well scaled (rad, mm). The loss (5) is
+a sum of squares, so Levenberg–Marquardt (default) or Gauss–Newton solve it with forward-
+mode Jacobians (6 tangents against thousands of residuals); BFGS and plain gradient descent
+(the paper's) minimise the scalar instead, for comparison.
+
+A solve runs in two stages: first with the tip term (β), which pulls the mesh into the
+basin quickly; then with ``beta_final`` (0 by default), which removes the tip term's bias
+where a foreshortened phalanx's contour tip and its tip vertex part.
+
+Sequences: :func:`fit_sequence` runs chunks of consecutive frames through ``lax.scan``,
+each frame starting from the previous frame's solution, or from its geometric
+initialisation when that scores a lower loss or the previous frame failed; ``lanes`` chunks
+run side by side under ``vmap``. Shapes are static (frames padded to whole chunks), so a
+session compiles once. Failure is a value: every frame records optimistix's result code and
+its number of steps; nothing raises inside the batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from .losses import LossSettings, MeshArrays, ViewTargets, residuals, total_loss
+from .rasterizer import Camera, Pose, SilhouetteSettings, so3_exp
+
+SOLVERS = ("lm", "gn", "bfgs", "gd")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """How poses are solved.
+
+    Attributes:
+        solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"bfgs"`` or
+            ``"gd"`` (gradient descent, as in the paper).
+        max_steps: step limit of each stage.
+        rtol, atol: optimistix tolerances (float32 needs ~1e-4).
+        loss: the loss weights of the first stage.
+        beta_final: the tip weight of the second stage (``None``: a single stage).
+        silhouette: rasterizer settings (σ is also the matched targets' σ).
+        chunk: frames per warm-started chunk.
+        lanes: chunks solved side by side under ``vmap``.
+        learning_rate: gradient descent's step size.
+        rolls: roll hypotheses (about the finger axis, from nail-up) of the geometric
+            initialisation. A phalanx's silhouettes barely tell nail from pad, and a
+            nail-down hypothesis often scores as well as the truth; fingers that work a
+            touch screen face it with the pad, so the defaults keep the nail within ±60°
+            of up.
+    """
+
+    solver: str = "lm"
+    max_steps: int = 40
+    rtol: float = 1e-3
+    atol: float = 1e-3
+    loss: LossSettings = LossSettings()
+    beta_final: float | None = 0.0
+    silhouette: SilhouetteSettings = SilhouetteSettings()
+    chunk: int = 16
+    lanes: int = 1
+    learning_rate: float = 1e-5
+    rolls: tuple[float, ...] = (-np.pi / 3, 0.0, np.pi / 3)
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+
+    def stages(self) -> tuple[tuple[LossSettings, SilhouetteSettings], ...]:
+        first = (self.loss, self.silhouette)
+        if self.beta_final is None:
+            return (first,)
+        return first, (dataclasses.replace(self.loss, beta=self.beta_final), self.silhouette)
+
+
+class FrameTargets(eqx.Module):
+    """Everything one frame's fit needs; stack leading axes for frames.
+
+    Attributes:
+        views: :class:`ViewTargets` with a leading view axis (rear, top).
+        init: the geometric initial pose.
+        valid: ``()`` bool, False for frames not to be fitted (padding, no finger).
+    """
+
+    views: ViewTargets
+    init: Pose
+    valid: jax.Array
+
+
+class FitOutput(eqx.Module):
+    """Per-frame results (leading frame axis): pose, loss, steps, result code, start used."""
+
+    pose: Pose
+    loss: jax.Array
+    steps: jax.Array
+    result: jax.Array
+    warm: jax.Array
+
+
+def _solver(settings: FitSettings):
+    cholesky = lx.Normal(lx.Cholesky())
+    if settings.solver == "lm":
+        return optx.LevenbergMarquardt(settings.rtol, settings.atol, linear_solver=cholesky)
+    if settings.solver == "gn":
+        return optx.GaussNewton(settings.rtol, settings.atol, linear_solver=cholesky)
+    if settings.solver == "bfgs":
+        return optx.BFGS(settings.rtol, settings.atol)
+    return optx.GradientDescent(settings.learning_rate, settings.rtol, settings.atol)
+
+
+def _pivot_pose(start: Pose, delta, mesh: MeshArrays) -> Pose:
+    return start.retract(delta, pivot=mesh.tip)
+
+
+def solve_frame(
+    start: Pose, mesh: MeshArrays, cameras: Camera, views: ViewTargets, settings: FitSettings
+) -> tuple[Pose, jax.Array, jax.Array]:
+    """Solve one frame from ``start`` through every stage.
+
+    Returns ``(pose, steps, result)``: the final pose, the total number of steps and the
+    worst optimistix result code over the stages (0 = successful).
+    """
+    solver = _solver(settings)
+    steps = jnp.zeros((), jnp.int32)
+    result = jnp.zeros((), jnp.int32)
+    pose = start
+    for loss_settings, sil in settings.stages():
+
+        def fn(delta, args, loss_settings=loss_settings, sil=sil):
+            p = _pivot_pose(args, delta, mesh)
+            if settings.solver in ("lm", "gn"):
+                return residuals(p, mesh, cameras, views, sil, loss_settings)
+            return total_loss(p, mesh, cameras, views, sil, loss_settings)
+
+        y0 = jnp.zeros(6, jnp.float32)
+        kwargs = dict(args=pose, max_steps=settings.max_steps, throw=False)
+        if settings.solver in ("lm", "gn"):
+            sol = optx.least_squares(fn, solver, y0, options={"jac": "fwd"}, **kwargs)
+        else:
+            sol = optx.minimise(fn, solver, y0, **kwargs)
+        # A stage that ran out of steps still improved the pose: keep its last iterate.
+        pose = _pivot_pose(pose, sol.value, mesh)
+        steps = steps + sol.stats["num_steps"].astype(jnp.int32)
+        result = jnp.maximum(result, _result_code(sol.result))
+    return pose, steps, result
+
+
+def _result_code(result) -> jax.Array:
+    # RESULTS is an equinox Enumeration; its `_value` is the integer code.
+    return jnp.asarray(result._value, jnp.int32)
+
+
+def result_name(code: int) -> str:
+    """The optimistix result name of an integer code (``"successful"``, ``"max_steps_reached"``...).
+
+    ``-1`` is this module's own: the frame was not fitted.
+    """
+    if int(code) == -1:
+        return "not_fitted"
+    for name, item in getattr(optx.RESULTS, "_name_to_item", {}).items():
+        if int(item._value) == int(code):
+            return name
+    return f"code_{int(code)}"
+
+
+def _frame_loss(pose, mesh, cameras, views, settings: FitSettings):
+    """The paper's loss (5) with the configured α, β at the final stage's σ."""
+    return total_loss(pose, mesh, cameras, views, settings.stages()[-1][1], settings.loss)
+
+
+def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> FitOutput:
+    """Warm-started solves over one chunk ``(C, ...)`` with ``lax.scan``."""
+
+    def step(carry, frame: FrameTargets):
+        prev, prev_ok = carry
+        l_prev = _frame_loss(prev, mesh, cameras, frame.views, settings)
+        l_init = _frame_loss(frame.init, mesh, cameras, frame.views, settings)
+        warm = prev_ok & (l_prev <= l_init)
+        start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), prev, frame.init)
+
+        def run(_):
+            pose, steps, result = solve_frame(start, mesh, cameras, frame.views, settings)
+            return pose, steps, result
+
+        def skip(_):
+            return start, jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32)
+
+        pose, steps, result = jax.lax.cond(frame.valid, run, skip, None)
+        loss = _frame_loss(pose, mesh, cameras, frame.views, settings)
+        ok = frame.valid & (result == 0) & jnp.isfinite(loss)
+        carry = (jax.tree.map(lambda a, b: jnp.where(ok, a, b), pose, prev), ok)
+        return carry, FitOutput(pose, loss, steps, result, warm)
+
+    first = jax.tree.map(lambda x: x[0], chunk.init)
+    _, out = jax.lax.scan(step, (first, jnp.zeros((), bool)), chunk)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _fit_chunks(mesh, cameras, chunks: FrameTargets, settings: FitSettings) -> FitOutput:
+    """``(L, C, ...)``: ``L`` lanes of ``C``-frame chunks, vmapped over lanes."""
+    return jax.vmap(lambda c: _scan_chunk(mesh, cameras, c, settings))(chunks)
+
+
+def fit_sequence(
+    mesh: MeshArrays, cameras: Camera, frames: FrameTargets, settings: FitSettings = FitSettings()
+) -> FitOutput:
+    """Fit ``N`` consecutive frames (leading axis of ``frames``), warm-started chunk by chunk.
+
+    Frames are padded to whole chunks and groups of ``settings.lanes`` chunks, so every
+    call with the same settings and chunk shape reuses one compilation.
+    """
+    n = int(frames.valid.shape[0])
+    C, L = settings.chunk, settings.lanes
+    per_call = C * L
+    total = -(-n // per_call) * per_call
+    padded = jax.tree.map(lambda x: _pad(x, total), frames)
+    padded = eqx.tree_at(lambda f: f.valid, padded, _pad(frames.valid, total, fill=False))
+    outs = []
+    for start in range(0, total, per_call):
+        group = jax.tree.map(lambda x: x[start : start + per_call].reshape((L, C) + x.shape[1:]), padded)
+        out = _fit_chunks(mesh, cameras, group, settings)
+        outs.append(jax.tree.map(lambda x: x.reshape((per_call,) + x.shape[2:]), out))
+    out = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
+    return out
+
+
+def _pad(x, total, fill=None):
+    x = jnp.asarray(x)
+    n = x.shape[0]
+    if n == total:
+        return x
+    if fill is None:  # repeat the last frame: finite, harmless values
+        extra = jnp.repeat(x[-1:], total - n, axis=0)
+    else:
+        extra = jnp.full((total - n,) + x.shape[1:], fill, x.dtype)
+    return jnp.concatenate([x, extra])
+
+
+# ----------------------------------------------------------------------------- initialisation
+
+
+def triangulate(cameras: list, tips_uv: np.ndarray) -> np.ndarray:
+    """3D point (mm) from 2D points in two or more views (linear DLT on undistorted points)."""
+    import cv2
+
+    rows = []
+    for cam, uv in zip(cameras, tips_uv):
+        K = np.asarray(cam.K, np.float64)
+        d = np.asarray(cam.dist, np.float64)
+        xn = cv2.undistortPoints(np.asarray(uv, np.float64).reshape(1, 1, 2), K, d).reshape(2)
+        P = np.hstack([np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)[:, None]])
+        rows += [xn[0] * P[2] - P[0], xn[1] * P[2] - P[1]]
+    _, _, vt = np.linalg.svd(np.asarray(rows))
+    X = vt[-1]
+    return X[:3] / X[3]
+
+
+def _ray(cam, uv) -> np.ndarray:
+    import cv2
+
+    K = np.asarray(cam.K, np.float64)
+    xn = cv2.undistortPoints(np.asarray(uv, np.float64).reshape(1, 1, 2), K, np.asarray(cam.dist, np.float64)).reshape(2)
+    return np.asarray(cam.R, np.float64).T @ np.array([xn[0], xn[1], 1.0])
+
+
+def axis_from_views(cameras: list, tips_uv: np.ndarray, axes_uv: np.ndarray, tip3d: np.ndarray) -> np.ndarray | None:
+    """The finger's 3D axis (unit, pointing to the tip) from each view's 2D axis.
+
+    Each view's axis line back-projects to a plane through its camera centre; the planes
+    meet in the axis direction. ``None`` when the planes are nearly parallel.
+    """
+    normals = []
+    for cam, uv, a in zip(cameras, tips_uv, axes_uv):
+        r1, r2 = _ray(cam, uv), _ray(cam, np.asarray(uv) - 10.0 * np.asarray(a))
+        n = np.cross(r1, r2)
+        normals.append(n / (np.linalg.norm(n) + 1e-12))
+    d = np.cross(normals[0], normals[1])
+    if np.linalg.norm(d) < 0.05:
+        return None
+    d /= np.linalg.norm(d)
+    # Orient it so that each view sees the tip at the axis's forward end.
+    votes = 0.0
+    for cam, a in zip(cameras, axes_uv):
+        R = np.asarray(cam.R, np.float64)
+        t = np.asarray(cam.t, np.float64)
+        K = np.asarray(cam.K, np.float64)
+
+        def px(X):
+            x = R @ X + t
+            return (K @ (x / x[2]))[:2]
+
+        votes += float(np.dot(px(tip3d) - px(tip3d - 10.0 * d), a))
+    return d if votes >= 0 else -d
+
+
+def init_hypotheses(mesh_tip: np.ndarray, tip3d: np.ndarray, axis: np.ndarray, rolls) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Candidate poses ``(R, t)``: the axis and its flip, each at several rolls.
+
+    The mesh's +x goes along ``axis``, its +y (nail) starts toward the phone's +z, and the
+    tip vertex sits on ``tip3d``.
+    """
+    out = []
+    for d in (axis, -axis):
+        up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+        y = up - (up @ d) * d
+        y /= np.linalg.norm(y)
+        z = np.cross(d, y)
+        for r in rolls:
+            c, s = np.cos(r), np.sin(r)
+            R = np.stack([d, c * y + s * z, -s * y + c * z], axis=1)
+            out.append((R, tip3d - R @ mesh_tip))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _score_hypotheses(mesh, cameras, views: ViewTargets, rotvecs, translations, settings: FitSettings):
+    """Loss of every hypothesis ``(N, K)`` for frames ``(N, ...)``, first-stage settings."""
+    loss_settings, sil = settings.stages()[0]
+
+    def one(views_f, rv, tr):
+        return jax.vmap(lambda r, t: total_loss(Pose(r, t), mesh, cameras, views_f, sil, loss_settings))(rv, tr)
+
+    return jax.vmap(one)(views, rotvecs, translations)
+
+
+def geometric_init(
+    mesh: MeshArrays,
+    cameras_list: list,
+    cameras: Camera,
+    views: ViewTargets,
+    tips_uv: np.ndarray,
+    axes_uv: np.ndarray,
+    ok: np.ndarray,
+    default_axis: np.ndarray,
+    settings: FitSettings = FitSettings(),
+) -> Pose:
+    """Start poses ``(N,)`` from the two views' 2D tips and mask axes, best of the hypotheses.
+
+    Args:
+        mesh, cameras: mesh arrays and the stacked (rear, top) cameras.
+        cameras_list: the same cameras as a list (NumPy side).
+        views: stacked :class:`ViewTargets` ``(N, 2, ...)``.
+        tips_uv: ``(N, 2, 2)`` 2D tips (rear, top); axes_uv: ``(N, 2, 2)`` unit mask axes
+            pointing toward the tip.
+        ok: ``(N,)`` frames with both tips found.
+        default_axis: the axis used where the views' axes do not determine one.
+    """
+    from .rasterizer import so3_log
+
+    n = len(ok)
+    mesh_tip = np.asarray(mesh.tip, np.float64)
+    rv, tr = [], []
+    for i in range(n):
+        if ok[i]:
+            tip3d = triangulate(cameras_list, tips_uv[i])
+            axis = axis_from_views(cameras_list, tips_uv[i], axes_uv[i], tip3d)
+        else:
+            tip3d, axis = np.array([0.0, -70.0, 15.0]), None
+        hyps = init_hypotheses(mesh_tip, tip3d, default_axis if axis is None else axis, settings.rolls)
+        rv.append([np.asarray(so3_log(jnp.asarray(R, jnp.float32))) for R, _ in hyps])
+        tr.append([t for _, t in hyps])
+    rv = jnp.asarray(np.array(rv), jnp.float32)
+    tr = jnp.asarray(np.array(tr), jnp.float32)
+    scores = _score_hypotheses(mesh, cameras, views, rv, tr, settings)
+    best = jnp.argmin(jnp.where(jnp.isfinite(scores), scores, jnp.inf), axis=1)
+    idx = jnp.arange(n)
+    return Pose(rv[idx, best], tr[idx, best])
+
+
+def stack(items):
+    """Stack a list of equal pytrees along a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)

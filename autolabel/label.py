@@ -1,0 +1,424 @@
+"""Label captured sessions: masks → tips → fits → quality flags → dataset rows.
+
+The orchestration of DESIGN.md's data flow, one session chunk at a time::
+
+    frames ─preprocess─▶ views ─segment─▶ masks ─tips─▶ tip + refined mask + θ ─fit─▶ pose
+                                                                                   │
+                                                         rows + quality ─▶ DatasetWriter
+
+Every frame gets a row. Frames that cannot or should not be fitted (no finger, a finger in
+one view only, a tip not found) are rows with ``accepted = False`` and a ``reason``; fits
+are judged by :class:`QualitySettings`. Chunks are written as they finish, so an
+interrupted run keeps every finished chunk and ``resume=True`` skips them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import __version__
+from .datasets import DatasetError, DatasetWriter, make_row, mesh_metadata
+from .fit import FitSettings, FrameTargets, fit_sequence, geometric_init, result_name, stack
+from .io import list_images, read_rgb
+from .losses import MeshArrays, ViewTargets, prepare_view, render_view
+from .meshes import Mesh, builtin
+from .preprocess import preprocess_session
+from .rasterizer import Pose, Rig, RigError, load_rig, project
+from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
+from .tips import TipSettings, detect_tips
+
+VIEWS = ("rear", "top")
+
+
+class SessionError(ValueError):
+    """A session folder that cannot be labelled; the message names the file at fault."""
+
+
+@dataclass(frozen=True)
+class QualitySettings:
+    """Thresholds that accept or reject a fit (defaults measured on noisy synthetic sessions).
+
+    Attributes:
+        min_iou: the fitted silhouette's IoU with the refined mask, in each view.
+        max_tip_error_px: distance between the projected 3D tip and the detected 2D tip.
+        max_jump_mm: tip displacement from the previous accepted frame, per frame at 30 fps
+            (scaled by the session's fps).
+    """
+
+    min_iou: float = 0.8
+    max_tip_error_px: float = 6.0
+    max_jump_mm: float = 12.0
+
+
+@dataclass(frozen=True)
+class LabelSettings:
+    """Everything that decides the labels (stored in the dataset's metadata)."""
+
+    fit: FitSettings = FitSettings()
+    tips: TipSettings = TipSettings()
+    quality: QualitySettings = QualitySettings()
+    min_mask_area_px: int = 150
+    theta_factor: float = 1.1
+    chunk: int = 32
+
+    def to_json(self) -> dict:
+        return _jsonable(dataclasses.asdict(self))
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+# ----------------------------------------------------------------------------- sessions
+
+
+@dataclass(frozen=True)
+class Session:
+    """A validated session folder (DESIGN.md's input contract)."""
+
+    path: Path
+    name: str
+    rig: Rig
+    hand: str
+    digit: str
+    stems: tuple[str, ...]
+    fps: float = 30.0
+    no_finger_frames: tuple[str, ...] = ()
+    has_masks: bool = False
+
+
+def open_session(path, hand: str | None = None, digit: str | None = None, preprocess: bool = True) -> Session:
+    """Validate a session folder; preprocess raw ``frames/`` into ``views/`` when needed.
+
+    Raises :class:`SessionError` (or :class:`~autolabel.rasterizer.RigError`) naming the
+    file: missing or malformed ``rig.json``/``session.json``, no frames, stems that differ
+    between the views.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise SessionError(f"{path}: session folder not found")
+    rig = load_rig(path / "rig.json")
+    meta = {}
+    if (path / "session.json").is_file():
+        try:
+            meta = json.loads((path / "session.json").read_text())
+        except json.JSONDecodeError as e:
+            raise SessionError(f"{path / 'session.json'}: not valid JSON ({e})") from None
+    hand = hand or meta.get("hand")
+    digit = digit or meta.get("digit")
+    if hand not in ("left", "right"):
+        raise SessionError(f"{path}: hand must be 'left' or 'right' (give --hand or session.json 'hand'), got {hand!r}")
+    if digit not in ("thumb", "index"):
+        raise SessionError(f"{path}: digit must be 'thumb' or 'index' (give --digit or session.json 'digit'), got {digit!r}")
+    views_dir = path / "views"
+    if preprocess and (path / "frames").is_dir() and not all((views_dir / v).is_dir() for v in VIEWS):
+        preprocess_session(path, rig)
+    stems = {}
+    for v in VIEWS:
+        folder = views_dir / v
+        if not folder.is_dir():
+            raise SessionError(f"{folder}: missing view folder (a session needs frames/ or views/rear and views/top)")
+        stems[v] = tuple(list_images(folder))
+    if stems["rear"] != stems["top"]:
+        only_r = sorted(set(stems["rear"]) - set(stems["top"]))[:5]
+        only_t = sorted(set(stems["top"]) - set(stems["rear"]))[:5]
+        raise SessionError(f"{views_dir}: frame stems differ between views (only in rear: {only_r}, only in top: {only_t})")
+    if not stems["rear"]:
+        raise SessionError(f"{views_dir}: the session has no frames")
+    has_masks = (path / "masks.npz").is_file() or all((path / "masks" / v).is_dir() for v in VIEWS)
+    return Session(
+        path.absolute(), path.name, rig, hand, digit, stems["rear"], float(meta.get("fps", 30.0)),
+        tuple(meta.get("no_finger_frames", ())), has_masks,
+    )
+
+
+class MaskSource:
+    """Masks of a session by stem: external masks when the session has them, else the built-in segmenter."""
+
+    def __init__(self, session: Session, segmenter: Callable | None = None, max_background: int = 16):
+        self.session = session
+        self.segmenter = None
+        if not session.has_masks:
+            seg = segmenter or BackgroundSkinSegmenter()
+            if isinstance(seg, BackgroundSkinSegmenter) and seg.backgrounds is None:
+                # Background model from the frames the session names as empty, else chosen.
+                for v in VIEWS:
+                    names = list(session.no_finger_frames) or list(session.stems[: 4 * max_background : 4])
+                    imgs = np.stack([read_rgb(session.path / "views" / v / f"{s}.png") for s in names])
+                    frames = list(range(len(names))) if session.no_finger_frames else None
+                    seg = seg.fit(imgs, v, frames=frames)
+            self.segmenter = seg
+
+    def masks(self, stems: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+        """``{view: {stem: (H, W) bool}}``; a stem without a mask file gets an empty mask."""
+        out = {}
+        for v in VIEWS:
+            w, h = self.session.rig[v].image_size
+            if self.segmenter is None:
+                got = load_masks(self.session.path, v, list(stems), (w, h))
+            else:
+                imgs = np.stack([read_rgb(self.session.path / "views" / v / f"{s}.png") for s in stems])
+                if imgs.shape[1:3] != (h, w):
+                    raise MaskError(f"{self.session.path / 'views' / v}: views are {imgs.shape[2]}×{imgs.shape[1]}, rig says {w}×{h}")
+                got = dict(zip(stems, self.segmenter(imgs, v)))
+            out[v] = {s: np.asarray(got.get(s, np.zeros((h, w), bool)), bool) for s in stems}
+        return out
+
+
+# ----------------------------------------------------------------------------- one chunk
+
+
+@dataclass
+class FramePrep:
+    """What the front end found for one frame."""
+
+    stem: str
+    reason: str = ""
+    label: str = ""
+    tips: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
+    axes: np.ndarray = field(default_factory=lambda: np.tile([0.0, -1.0], (2, 1)))
+    refined: list = field(default_factory=list)
+    theta: np.ndarray = field(default_factory=lambda: np.full(2, 40.0))
+
+
+def prepare_frame(stem: str, masks: dict[str, np.ndarray], session: Session, mesh: Mesh, settings: LabelSettings) -> FramePrep:
+    """Segmentation checks and tip detection of one frame (no fitting)."""
+    prep = FramePrep(stem, label=session.digit)
+    empty = {v: is_no_finger(masks[v], settings.min_mask_area_px) for v in VIEWS}
+    if all(empty.values()):
+        prep.reason, prep.label = "no finger", "no_finger"
+        return prep
+    if any(empty.values()):
+        prep.reason = "finger in one view only (" + ", ".join(v for v in VIEWS if empty[v]) + " empty)"
+        return prep
+    results, _ = detect_tips(masks, session.rig, session.hand, session.digit, mesh.length_mm, settings.tips, settings.theta_factor)
+    bad = [f"{v}: {r.reason}" for v, r in results.items() if not r.ok]
+    if bad:
+        prep.reason = "tip not found (" + "; ".join(bad) + ")"
+        return prep
+    for j, v in enumerate(VIEWS):
+        r = results[v]
+        prep.tips[j] = r.tip_uv
+        prep.axes[j] = r.axis_uv
+        prep.theta[j] = r.theta_px
+        prep.refined.append(r.refined)
+    return prep
+
+
+@functools.partial(jax.jit, static_argnames=("sil",))
+def render_windows(poses: Pose, mesh: MeshArrays, cameras, views: ViewTargets, sil):
+    """Fitted silhouettes ``(N, 2, S, S)`` and projected tips ``(N, 2, 2)`` for ``N`` frames."""
+
+    def frame(pose, v):
+        return jax.vmap(lambda c, t: render_view(pose, mesh, c, t, sil))(cameras, v)
+
+    return jax.vmap(frame)(poses, views)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def label_chunk(
+    session: Session, stems: Sequence[str], masks, mesh: Mesh, mesh_arrays: MeshArrays,
+    settings: LabelSettings, previous_tip: np.ndarray | None,
+) -> tuple[list[dict], dict, np.ndarray | None]:
+    """Rows for one chunk of consecutive frames, refined masks, and the last accepted tip."""
+    fs = settings.fit
+    cams = session.rig.stacked(VIEWS)
+    cams_list = [session.rig[v] for v in VIEWS]
+    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, session, mesh, settings) for s in stems]
+    n = len(stems)
+    h, w = session.rig["rear"].image_size[1], session.rig["rear"].image_size[0]
+    empty = np.zeros((h, w), bool)
+    views = []
+    for p in preps:
+        per_view = []
+        for j in range(2):
+            m = p.refined[j] if p.refined else empty
+            tip = p.tips[j] if not p.reason else None
+            per_view.append(prepare_view(m, tip, float(p.theta[j]), fs.silhouette.window, fs.loss, fs.silhouette.sigma))
+        views.append(stack(per_view))
+    views = stack(views)
+    ok = np.array([not p.reason for p in preps])
+    tips_uv = np.stack([p.tips for p in preps])
+    axes_uv = np.stack([p.axes for p in preps])
+    default_axis = np.array([0.0, 1.0, 0.0]) if session.digit == "index" else np.array([1.0 if session.hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2)
+    init = geometric_init(mesh_arrays, cams_list, cams, views, np.nan_to_num(tips_uv), axes_uv, ok, default_axis, fs)
+    frames = FrameTargets(views, init, jnp.asarray(ok))
+    out = fit_sequence(mesh_arrays, cams, frames, fs)
+    A, tip_proj = render_windows(out.pose, mesh_arrays, cams, views, fs.silhouette)
+    A, tip_proj = np.asarray(A), np.asarray(tip_proj)
+    R = np.asarray(out.pose.rotation)
+    t = np.asarray(out.pose.translation)
+    tip3d = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + t
+    loss = np.asarray(out.loss)
+    steps = np.asarray(out.steps)
+    result = np.asarray(out.result)
+    target = np.asarray(views.mask)
+    q = settings.quality
+    max_jump = q.max_jump_mm * 30.0 / max(session.fps, 1e-6)
+    rows = []
+    for i, p in enumerate(preps):
+        base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
+                    digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
+        if p.reason:
+            rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_nan2(p.tips[0]), tip_2d_top=_nan2(p.tips[1])))
+            continue
+        ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
+        tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
+        reasons = []
+        if result[i] != 0:
+            reasons.append(f"solver: {result_name(result[i])}")
+        if not np.all(np.isfinite(tip3d[i])) or not np.isfinite(loss[i]):
+            reasons.append("solver: non-finite pose")
+        for j, v in enumerate(VIEWS):
+            if ious[j] < q.min_iou:
+                reasons.append(f"IoU {v} {ious[j]:.2f} < {q.min_iou}")
+            if tip_err[j] > q.max_tip_error_px:
+                reasons.append(f"tip error {v} {tip_err[j]:.1f} px > {q.max_tip_error_px}")
+        if previous_tip is not None and np.linalg.norm(tip3d[i] - previous_tip) > max_jump:
+            reasons.append(f"jump {np.linalg.norm(tip3d[i] - previous_tip):.1f} mm > {max_jump:.1f}")
+        accepted = not reasons
+        if accepted:
+            previous_tip = tip3d[i]
+        rows.append(make_row(
+            **base, rotation=R[i].reshape(9), translation=t[i], tip=tip3d[i], tip_2d_rear=p.tips[0],
+            tip_2d_top=p.tips[1], iou_rear=ious[0], iou_top=ious[1], loss=float(loss[i]), steps=int(steps[i]),
+            tip_error_2d_rear=float(tip_err[0]), tip_error_2d_top=float(tip_err[1]), accepted=accepted,
+            reason="; ".join(reasons), result=result_name(result[i]),
+        ))
+    refined = {p.stem: p.refined for p in preps if p.refined}
+    return rows, refined, previous_tip
+
+
+def _nan2(x):
+    return np.asarray(x, np.float64) if np.all(np.isfinite(x)) else None
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """A progress line with frames/s and ETA on a terminal, plain log lines otherwise."""
+
+    def __init__(self, total: int, stream=None, every_s: float = 5.0):
+        self.total, self.done, self.t0 = total, 0, time.perf_counter()
+        self.stream = stream or sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.every_s, self._last = every_s, 0.0
+
+    def update(self, n: int, what: str = "") -> None:
+        self.done += n
+        el = time.perf_counter() - self.t0
+        fps = self.done / el if el > 0 else 0.0
+        eta = (self.total - self.done) / fps if fps > 0 else float("nan")
+        line = f"{self.done}/{self.total} frames  {fps:5.1f} frames/s  ETA {eta:5.0f} s  {what}"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(100))
+            if self.done >= self.total:
+                self.stream.write("\n")
+        elif el - self._last >= self.every_s or self.done >= self.total:
+            self.stream.write(line + "\n")
+            self._last = el
+        self.stream.flush()
+
+
+# ----------------------------------------------------------------------------- sessions → dataset
+
+
+@dataclass(frozen=True)
+class LabelReport:
+    """What a labelling run did."""
+
+    out: Path
+    frames: int
+    accepted: int
+    skipped_chunks: int
+    seconds: float
+
+
+def label_sessions(
+    sessions: Sequence,
+    out,
+    settings: LabelSettings = LabelSettings(),
+    mesh: Mesh | None = None,
+    hand: str | None = None,
+    digit: str | None = None,
+    resume: bool = False,
+    segmenter: Callable | None = None,
+    progress: bool = True,
+) -> LabelReport:
+    """Label every frame of ``sessions`` into the dataset directory ``out``.
+
+    Args:
+        sessions: session folders (or opened :class:`Session` objects).
+        out: the dataset directory (``DATASET.parquet``); must not exist unless ``resume``.
+        mesh: the phalanx mesh; default the built-in one of each session's digit.
+        hand, digit: override ``session.json``.
+        resume: continue an interrupted run, skipping its finished chunks.
+        segmenter: a callable ``(views (N, H, W, 3), view) -> masks`` for sessions without
+            masks (default :class:`~autolabel.segment.BackgroundSkinSegmenter`).
+    """
+    t0 = time.perf_counter()
+    opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
+    names = [s.name for s in opened]
+    if len(set(names)) != len(names):
+        raise SessionError(f"two sessions share a folder name: {names}")
+    meshes = {s.digit: mesh if mesh is not None else builtin(s.digit) for s in opened}
+    metadata = {
+        "settings": settings.to_json(),
+        "mesh": {d: mesh_metadata(m) for d, m in sorted(meshes.items())},
+        "rig": {s.name: s.rig.to_json() for s in opened},
+        "version": __version__,
+    }
+    writer = DatasetWriter(out, metadata, resume=resume)
+    total = sum(len(s.stems) for s in opened)
+    bar = Progress(total) if progress else None
+    accepted = frames = skipped = 0
+    try:
+        for s in opened:
+            m = meshes[s.digit]
+            ma = MeshArrays.from_mesh(m)
+            source = None
+            previous_tip = None
+            for c, start in enumerate(range(0, len(s.stems), settings.chunk)):
+                stems = s.stems[start : start + settings.chunk]
+                if writer.is_done(s.name, c):
+                    skipped += 1
+                    if bar:
+                        bar.update(len(stems), f"{s.name}: chunk {c} done before")
+                    continue
+                source = source or MaskSource(s, segmenter)
+                masks = source.masks(stems)
+                rows, refined, previous_tip = label_chunk(s, stems, masks, m, ma, settings, previous_tip)
+                for row in rows:
+                    if row["frame"] in refined:
+                        for j, v in enumerate(VIEWS):
+                            row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
+                writer.write_chunk(s.name, c, rows, metadata={"rig": s.rig.to_json()})
+                frames += len(rows)
+                accepted += sum(bool(r["accepted"]) for r in rows)
+                if bar:
+                    bar.update(len(stems), f"{s.name}: {accepted}/{frames} accepted")
+    finally:
+        writer.close()
+    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0)

@@ -1,0 +1,306 @@
+"""The paper's losses (section 3.3, equations 1–5) as residual vectors and as a scalar.
+
+Per view ``v`` with rendered soft silhouette ``m_proj``, refined mask ``m_est`` and 2D tip
+``t``::
+
+    L_sil  = ‖w ⊙ (m_proj − m_est)‖²                                          (1)
+    w(p)   = exp(−d/θ) if d < θ else 1,   d = ‖p − t‖                         (2)
+    L_dist = ‖m_proj^x − m_est^x‖² / W + ‖m_proj^y − m_est^y‖² / H            (3)
+    L_tips = ‖Tip_proj − t‖²                                                  (4)
+    L      = Σ_v L_sil + α L_dist + β L_tips                                  (5)
+
+with ``m^x``, ``m^y`` the column and row sums over the whole ``W × H`` view. Every term is a
+sum of squares, so :func:`residuals` returns the vector ``r`` with ``L = ‖r‖² + c``; the
+constant ``c`` (mask mass outside the rendered window, where ``m_proj = 0``) is carried in
+:class:`ViewTargets` so that :func:`total_loss` is the paper's ``L`` exactly.
+
+The silhouette is rendered in a window of ``S × S`` samples at pitch ``scale`` (view px),
+see :func:`autolabel.rasterizer.soft_silhouette`; each sample stands for ``scale²`` view
+pixels, which the residuals weight accordingly. Targets are box-averaged onto the same
+samples by :func:`prepare_view`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .rasterizer import Camera, Pose, SilhouetteSettings, project, soft_silhouette
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """Weights of the general loss (5) and the silhouette weight map.
+
+    Attributes:
+        alpha: weight of the distribution-alignment loss (3).
+        beta: weight of the tip-distance loss (4), per px².
+        weight: ``"paper"`` for equation (2); ``"tip"`` for ``1 + tip_gain · exp(−d²/2θ_t²)``
+            with ``θ_t = θ / 3``, which stresses the tip end where the label is read.
+        tip_gain: the peak extra weight of the ``"tip"`` map.
+        target: ``"matched"`` compares the silhouette with the mask's boundary drawn with
+            the same soft profile (:func:`matched_target`); ``"binary"`` with the 0/1 mask
+            itself, as the paper does. A closed mesh puts two layers on its contour, so
+            its soft silhouette is 0.75 on the true boundary and ~1 px wider at 0.5
+            (σ = 1): against a binary mask the optimum shrinks the silhouette, tilting and
+            pushing the phalanx away from the cameras by about a millimetre.
+    """
+
+    alpha: float = 1.0
+    beta: float = 1.0
+    weight: str = "paper"
+    tip_gain: float = 2.0
+    target: str = "matched"
+
+    def __post_init__(self):
+        if self.weight not in ("paper", "tip"):
+            raise ValueError(f"weight must be 'paper' or 'tip', got {self.weight!r}")
+        if self.target not in ("matched", "binary"):
+            raise ValueError(f"target must be 'matched' or 'binary', got {self.target!r}")
+
+
+class ViewTargets(eqx.Module):
+    """One view's fitting targets on the window's samples (leading axes allowed).
+
+    Attributes:
+        mask: ``(S, S)`` refined mask box-averaged onto the samples, in ``[0, 1]``.
+        weight: ``(S, S)`` the weight map ``w`` at the samples.
+        origin: ``(2,)`` view-pixel position of sample ``[0, 0]``.
+        scale: ``()`` sample pitch in view px.
+        tip: ``(2,)`` the detected 2D tip (view px).
+        tip_valid: ``()`` 1.0 where the tip was found, else 0.0.
+        col_target, row_target: ``(S,)`` the mask's column (row) sums over the whole view
+            height (width), summed over each sample's ``scale`` columns (rows).
+        constant: ``()`` the part of ``L_sil + α L_dist`` that the window cannot change.
+        image_size: ``(W, H)`` of the view (static).
+    """
+
+    mask: Float[Array, "S S"]
+    weight: Float[Array, "S S"]
+    origin: Float[Array, "2"]
+    scale: Float[Array, ""]
+    tip: Float[Array, "2"]
+    tip_valid: Float[Array, ""]
+    col_target: Float[Array, "S"]
+    row_target: Float[Array, "S"]
+    constant: Float[Array, ""]
+    image_size: tuple[int, int] = eqx.field(static=True)
+
+
+def weight_map(
+    u: np.ndarray, v: np.ndarray, tip_uv, theta_px: float, settings: LossSettings
+) -> np.ndarray:
+    """The silhouette weight ``w`` of equation (2) (or the ``"tip"`` variant) at pixels ``(u, v)``."""
+    if tip_uv is None or not np.all(np.isfinite(tip_uv)):
+        return np.ones_like(u, dtype=np.float32)
+    d = np.hypot(u - tip_uv[0], v - tip_uv[1])
+    if settings.weight == "paper":
+        w = np.where(d < theta_px, np.exp(-d / theta_px), 1.0)
+    else:
+        w = 1.0 + settings.tip_gain * np.exp(-(d**2) / (2.0 * (theta_px / 3.0) ** 2))
+    return w.astype(np.float32)
+
+
+def matched_target(mask: np.ndarray, sigma: float) -> np.ndarray:
+    """The binary ``mask`` re-drawn with a closed mesh's soft contour profile, ``(H, W)`` float32.
+
+    With ``d`` the distance from a pixel centre to the mask boundary (signed, + inside),
+    ``D = sigmoid(±d²/σ)`` and the value is ``1 − (1 − D)²``: the two layers (front and
+    back faces) that meet on a silhouette's contour.
+    """
+    m = (np.asarray(mask) > 0.5).astype(np.uint8)
+    if not m.any():
+        return np.zeros(m.shape, np.float32)
+    import cv2
+
+    d_in = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) - 0.5
+    d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) - 0.5
+    sd2 = np.where(m > 0, d_in**2, -(d_out**2))
+    D = 1.0 / (1.0 + np.exp(-np.clip(sd2 / sigma, -60.0, 60.0)))
+    return (1.0 - (1.0 - D) ** 2).astype(np.float32)
+
+
+def choose_window(mask: np.ndarray, window: int, fill: float = 0.75) -> tuple[np.ndarray, int]:
+    """Origin and integer pitch of a window that holds ``mask``'s bounding box.
+
+    The pitch is the smallest integer for which the box, grown by 1/``fill``, fits.
+    """
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        h, w = mask.shape
+        return np.round(np.array([(w - window) / 2.0, (h - window) / 2.0])), 1
+    extent = max(xs.max() - xs.min(), ys.max() - ys.min()) + 1
+    scale = max(1, int(math.ceil(extent / (fill * window))))
+    center = np.array([(xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0])
+    origin = np.round(center - scale * (window - 1) / 2.0)
+    return origin, scale
+
+
+def prepare_view(
+    mask: np.ndarray,
+    tip_uv,
+    theta_px: float,
+    window: int,
+    settings: LossSettings = LossSettings(),
+    sigma: float = 1.0,
+    origin=None,
+    scale: int | None = None,
+) -> ViewTargets:
+    """Targets of one view from its refined mask ``(H, W)`` and 2D tip (NumPy, outside jit).
+
+    The window is placed on the mask by :func:`choose_window` unless ``origin`` (integer)
+    and ``scale`` are given. With ``settings.target == "matched"`` sample ``[i, j]`` is
+    :func:`matched_target` (at ``sigma``, px²) at view pixel ``origin + scale · (j, i)``,
+    as the silhouette is sampled; a binary target averages the ``scale × scale`` pixels
+    around it instead.
+    """
+    m = np.asarray(mask, np.float32)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be 2-D (H, W), got shape {m.shape}")
+    H, W = m.shape
+    if origin is None or scale is None:
+        origin, scale = choose_window(m > 0.5, window)
+    origin = np.round(np.asarray(origin, np.float64))
+    s = int(scale)
+    n = window * s
+    pad = n + 2
+    if settings.target == "matched":
+        m = matched_target(m, sigma)
+        ox, oy = int(origin[0]), int(origin[1])
+        sampled = np.pad(m, pad)[oy + pad : oy + pad + n : s, ox + pad : ox + pad + n : s]
+        ox, oy = ox - s // 2, oy - s // 2  # blocks around the samples, for the sums below
+    else:
+        ox, oy = (int(round(o - (s - 1) / 2.0)) for o in origin)  # first pixel of block [0, 0]
+        block = np.pad(m, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
+        sampled = block.reshape(window, s, window, s).mean(axis=(1, 3))
+    # Column / row sums over the whole view, grouped by the samples' columns / rows.
+    colsum = np.pad(m.sum(axis=0), pad)
+    rowsum = np.pad(m.sum(axis=1), pad)
+    col_t = colsum[ox + pad : ox + pad + n].reshape(window, s).sum(1)
+    row_t = rowsum[oy + pad : oy + pad + n].reshape(window, s).sum(1)
+    jj = origin[0] + s * np.arange(window)
+    ii = origin[1] + s * np.arange(window)
+    uu, vv = np.meshgrid(jj, ii)
+    w = weight_map(uu, vv, tip_uv, theta_px, settings)
+    # What the window cannot see: mask pixels outside it (rendered 0 there).
+    yy, xx = np.mgrid[0:H, 0:W]
+    inside = (xx >= ox) & (xx < ox + n) & (yy >= oy) & (yy < oy + n)
+    w_full = weight_map(xx.astype(np.float64), yy.astype(np.float64), tip_uv, theta_px, settings)
+    outside_sil = float(np.sum((w_full * m)[~inside] ** 2))
+    col_out = colsum[pad:-pad].copy()
+    col_out[max(ox, 0) : max(ox + n, 0)] = 0.0
+    row_out = rowsum[pad:-pad].copy()
+    row_out[max(oy, 0) : max(oy + n, 0)] = 0.0
+    outside_dist = settings.alpha * (np.sum(col_out**2) / W + np.sum(row_out**2) / H)
+    tip_ok = tip_uv is not None and np.all(np.isfinite(tip_uv))
+    return ViewTargets(
+        mask=jnp.asarray(sampled, jnp.float32),
+        weight=jnp.asarray(w, jnp.float32),
+        origin=jnp.asarray(origin, jnp.float32),
+        scale=jnp.asarray(float(s), jnp.float32),
+        tip=jnp.asarray(tip_uv if tip_ok else (0.0, 0.0), jnp.float32),
+        tip_valid=jnp.asarray(1.0 if tip_ok else 0.0, jnp.float32),
+        col_target=jnp.asarray(col_t, jnp.float32),
+        row_target=jnp.asarray(row_t, jnp.float32),
+        constant=jnp.asarray(outside_sil + outside_dist, jnp.float32),
+        image_size=(W, H),
+    )
+
+
+class MeshArrays(eqx.Module):
+    """A mesh as device arrays: vertices ``(V, 3)`` mm, faces ``(F, 3)``, tip ``(3,)``."""
+
+    vertices: Float[Array, "V 3"]
+    faces: Array
+    tip: Float[Array, "3"]
+
+    @staticmethod
+    def from_mesh(mesh) -> "MeshArrays":
+        return MeshArrays(
+            jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(mesh.faces, jnp.int32),
+            jnp.asarray(mesh.tip, jnp.float32),
+        )
+
+
+def render_view(
+    pose: Pose, mesh: MeshArrays, camera: Camera, target: ViewTargets, sil: SilhouetteSettings
+) -> tuple[Float[Array, "S S"], Float[Array, "2"]]:
+    """The window's soft silhouette and the projected tip vertex for one view."""
+    uv, depth = project(camera, pose.apply(mesh.vertices))
+    A = soft_silhouette(uv, mesh.faces, target.origin, sil, depth, target.scale)
+    tip_uv, _ = project(camera, pose.apply(mesh.tip[None])[0])
+    return A, tip_uv
+
+
+def view_residuals(
+    A: Float[Array, "S S"], tip_uv: Float[Array, "2"], target: ViewTargets, settings: LossSettings
+) -> Float[Array, "R"]:
+    """Residuals of one view: silhouette ``S²``, distribution ``2S``, tip ``2``."""
+    s = target.scale
+    W, H = target.image_size
+    sil = (s * target.weight * (A - target.mask)).ravel()
+    mass = s * s
+    col = (mass * A.sum(0) - target.col_target) / jnp.sqrt(s * W)
+    row = (mass * A.sum(1) - target.row_target) / jnp.sqrt(s * H)
+    dist = math.sqrt(settings.alpha) * jnp.concatenate([col, row])
+    tip = math.sqrt(settings.beta) * target.tip_valid * (tip_uv - target.tip)
+    return jnp.concatenate([sil, dist, tip])
+
+
+def residuals(
+    pose: Pose,
+    mesh: MeshArrays,
+    cameras: Camera,
+    targets: ViewTargets,
+    sil: SilhouetteSettings,
+    settings: LossSettings,
+) -> Float[Array, "R"]:
+    """All residuals of equation (5) for a stack of views (leading axis of ``cameras``/``targets``)."""
+
+    def one(camera, target):
+        A, tip_uv = render_view(pose, mesh, camera, target, sil)
+        return view_residuals(A, tip_uv, target, settings)
+
+    return jax.vmap(one)(cameras, targets).ravel()
+
+
+def total_loss(
+    pose: Pose,
+    mesh: MeshArrays,
+    cameras: Camera,
+    targets: ViewTargets,
+    sil: SilhouetteSettings,
+    settings: LossSettings,
+) -> Float[Array, ""]:
+    """The scalar general loss ``L`` of equation (5), constants included."""
+    r = residuals(pose, mesh, cameras, targets, sil, settings)
+    return jnp.sum(r * r) + jnp.sum(targets.constant)
+
+
+def loss_terms(
+    pose: Pose,
+    mesh: MeshArrays,
+    cameras: Camera,
+    targets: ViewTargets,
+    sil: SilhouetteSettings,
+    settings: LossSettings,
+) -> dict[str, Float[Array, "V"]]:
+    """Each term of (5) per view, unweighted (``L_sil`` without the outside constant)."""
+
+    def one(camera, target):
+        A, tip_uv = render_view(pose, mesh, camera, target, sil)
+        r = view_residuals(A, tip_uv, target, LossSettings(1.0, 1.0, settings.weight, settings.tip_gain))
+        S = A.shape[0]
+        return {
+            "silhouette": jnp.sum(r[: S * S] ** 2),
+            "dist": jnp.sum(r[S * S : S * S + 2 * S] ** 2),
+            "tips": jnp.sum(r[-2:] ** 2),
+        }
+
+    return jax.vmap(one)(cameras, targets)
