@@ -45,7 +45,10 @@ class FitSettings:
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"bfgs"`` or
             ``"gd"`` (gradient descent, as in the paper).
-        max_steps: step limit of each stage.
+        max_steps: step limit of each stage. In float32, Levenberg–Marquardt typically sits
+            at its minimum after ~5 accepted steps and then only refuses steps, so that the
+            Cauchy tolerances may never be met; the limit, not the tolerance, then ends the
+            stage, with the best iterate (result ``max_steps_reached``, not a failure).
         rtol, atol: optimistix tolerances (float32 needs ~1e-4).
         loss: the loss weights of the first stage.
         beta_final: the tip weight of the second stage (``None``: a single stage).
@@ -53,6 +56,15 @@ class FitSettings:
         chunk: frames per warm-started chunk.
         lanes: chunks solved side by side under ``vmap``.
         learning_rate: gradient descent's step size.
+        warm_margin: a frame starts from the previous frame's orientation (placed at its own
+            triangulated tip) unless that start's loss exceeds this multiple of the geometric
+            initialisation's: the initialisation always matches the 2D tips, so an equal-loss
+            test would nearly always pick it and lose the temporal information.
+        prior_per_rad2, prior_per_mm2: a temporal prior on warm-started frames: the loss
+            grows by ``prior_per_rad2 · |δω|² + prior_per_mm2 · |δt|²`` for a move ``δ`` from
+            the previous frame's pose. Silhouettes of a short, round phalanx say little about
+            its orientation, and noisy masks then tilt it frame by frame; real motion at 30 fps
+            turns it by about a degree a frame. 0 disables it (the paper's independent fits).
         rolls: roll hypotheses (about the finger axis, from nail-up) of the geometric
             initialisation. A phalanx's silhouettes barely tell nail from pad, and a
             nail-down hypothesis often scores as well as the truth; fingers that work a
@@ -61,15 +73,18 @@ class FitSettings:
     """
 
     solver: str = "lm"
-    max_steps: int = 40
+    max_steps: int = 15
     rtol: float = 1e-3
     atol: float = 1e-3
     loss: LossSettings = LossSettings()
-    beta_final: float | None = 0.0
+    beta_final: float | None = 0.3
     silhouette: SilhouetteSettings = SilhouetteSettings()
     chunk: int = 16
     lanes: int = 1
     learning_rate: float = 1e-5
+    warm_margin: float = 1.5
+    prior_per_rad2: float = 400.0
+    prior_per_mm2: float = 0.05
     rolls: tuple[float, ...] = (-np.pi / 3, 0.0, np.pi / 3)
 
     def __post_init__(self):
@@ -123,36 +138,54 @@ def _pivot_pose(start: Pose, delta, mesh: MeshArrays) -> Pose:
 
 
 def solve_frame(
-    start: Pose, mesh: MeshArrays, cameras: Camera, views: ViewTargets, settings: FitSettings
+    start: Pose, mesh: MeshArrays, cameras: Camera, views: ViewTargets, settings: FitSettings,
+    warm: jax.Array | bool = False,
 ) -> tuple[Pose, jax.Array, jax.Array]:
     """Solve one frame from ``start`` through every stage.
 
-    Returns ``(pose, steps, result)``: the final pose, the total number of steps and the
-    worst optimistix result code over the stages (0 = successful).
+    With ``warm`` (``start`` is the previous frame's solution) the temporal prior of
+    ``settings`` is added. Returns ``(pose, steps, result)``: the final pose, the total
+    number of steps and the worst optimistix result code over the stages (0 = successful).
     """
     solver = _solver(settings)
     steps = jnp.zeros((), jnp.int32)
     result = jnp.zeros((), jnp.int32)
     pose = start
+    prior = jnp.where(warm, 1.0, 0.0) * jnp.sqrt(jnp.asarray(
+        [settings.prior_per_rad2] * 3 + [settings.prior_per_mm2] * 3, jnp.float32))
     for loss_settings, sil in settings.stages():
 
         def fn(delta, args, loss_settings=loss_settings, sil=sil):
-            p = _pivot_pose(args, delta, mesh)
-            if settings.solver in ("lm", "gn"):
-                return residuals(p, mesh, cameras, views, sil, loss_settings)
-            return total_loss(p, mesh, cameras, views, sil, loss_settings)
+            p0, offset = args
+            p = _pivot_pose(p0, delta, mesh)
+            r = residuals(p, mesh, cameras, views, sil, loss_settings)
+            r = jnp.concatenate([r, prior * (offset + delta)])
+            return r if settings.solver in ("lm", "gn") else jnp.sum(r * r)
 
         y0 = jnp.zeros(6, jnp.float32)
-        kwargs = dict(args=pose, max_steps=settings.max_steps, throw=False)
+        # The prior is on the whole move from ``start``: the stages' deltas add up (to first order).
+        kwargs = dict(args=(pose, offset if pose is not start else jnp.zeros(6, jnp.float32)),
+                      max_steps=settings.max_steps, throw=False)
         if settings.solver in ("lm", "gn"):
             sol = optx.least_squares(fn, solver, y0, options={"jac": "fwd"}, **kwargs)
         else:
             sol = optx.minimise(fn, solver, y0, **kwargs)
         # A stage that ran out of steps still improved the pose: keep its last iterate.
+        offset = kwargs["args"][1] + sol.value
         pose = _pivot_pose(pose, sol.value, mesh)
         steps = steps + sol.stats["num_steps"].astype(jnp.int32)
         result = jnp.maximum(result, _result_code(sol.result))
     return pose, steps, result
+
+
+def _usable(code: jax.Array) -> jax.Array:
+    """Whether a solve's result leaves a usable pose: success, or its best iterate at the step limit."""
+    ok = code == 0
+    for name in ("max_steps_reached", "nonlinear_max_steps_reached"):
+        item = getattr(optx.RESULTS, name, None)
+        if item is not None:
+            ok = ok | (code == _result_code(item))
+    return ok
 
 
 def _result_code(result) -> jax.Array:
@@ -183,13 +216,17 @@ def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> Fi
 
     def step(carry, frame: FrameTargets):
         prev, prev_ok = carry
-        l_prev = _frame_loss(prev, mesh, cameras, frame.views, settings)
+        # The previous frame's orientation, moved so that its tip sits where this frame's
+        # views put it (the geometric initialisation's tip).
+        tip_now = frame.init.apply(mesh.tip[None])[0]
+        tracked = Pose(prev.rotvec, tip_now - prev.rotation @ mesh.tip)
+        l_prev = _frame_loss(tracked, mesh, cameras, frame.views, settings)
         l_init = _frame_loss(frame.init, mesh, cameras, frame.views, settings)
-        warm = prev_ok & (l_prev <= l_init)
-        start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), prev, frame.init)
+        warm = prev_ok & (l_prev <= settings.warm_margin * l_init)
+        start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, frame.init)
 
         def run(_):
-            pose, steps, result = solve_frame(start, mesh, cameras, frame.views, settings)
+            pose, steps, result = solve_frame(start, mesh, cameras, frame.views, settings, warm)
             return pose, steps, result
 
         def skip(_):
@@ -197,7 +234,7 @@ def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> Fi
 
         pose, steps, result = jax.lax.cond(frame.valid, run, skip, None)
         loss = _frame_loss(pose, mesh, cameras, frame.views, settings)
-        ok = frame.valid & (result == 0) & jnp.isfinite(loss)
+        ok = frame.valid & _usable(result) & jnp.isfinite(loss)
         carry = (jax.tree.map(lambda a, b: jnp.where(ok, a, b), pose, prev), ok)
         return carry, FitOutput(pose, loss, steps, result, warm)
 

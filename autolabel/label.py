@@ -52,8 +52,9 @@ class QualitySettings:
     Attributes:
         min_iou: the fitted silhouette's IoU with the refined mask, in each view.
         max_tip_error_px: distance between the projected 3D tip and the detected 2D tip.
-        max_jump_mm: tip displacement from the previous accepted frame, per frame at 30 fps
-            (scaled by the session's fps).
+        max_jump_mm: a fitted tip farther than this from its fitted neighbours on both
+            sides (per frame at 30 fps, scaled by the session's fps) is an implausible jump;
+            a spike, not a fast motion, since a real motion stays near one neighbour.
     """
 
     min_iou: float = 0.8
@@ -195,6 +196,7 @@ class FramePrep:
     tips: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
     axes: np.ndarray = field(default_factory=lambda: np.tile([0.0, -1.0], (2, 1)))
     refined: list = field(default_factory=list)
+    full: list = field(default_factory=list)
     theta: np.ndarray = field(default_factory=lambda: np.full(2, 40.0))
 
 
@@ -219,6 +221,7 @@ def prepare_frame(stem: str, masks: dict[str, np.ndarray], session: Session, mes
         prep.axes[j] = r.axis_uv
         prep.theta[j] = r.theta_px
         prep.refined.append(r.refined)
+        prep.full.append(r.mask)
     return prep
 
 
@@ -241,7 +244,10 @@ def label_chunk(
     session: Session, stems: Sequence[str], masks, mesh: Mesh, mesh_arrays: MeshArrays,
     settings: LabelSettings, previous_tip: np.ndarray | None,
 ) -> tuple[list[dict], dict, np.ndarray | None]:
-    """Rows for one chunk of consecutive frames, refined masks, and the last accepted tip."""
+    """Rows for one chunk of consecutive frames, refined masks, and the last fitted tip.
+
+    ``previous_tip`` is the previous chunk's last fitted tip (for the jump check).
+    """
     fs = settings.fit
     cams = session.rig.stacked(VIEWS)
     cams_list = [session.rig[v] for v in VIEWS]
@@ -255,7 +261,8 @@ def label_chunk(
         for j in range(2):
             m = p.refined[j] if p.refined else empty
             tip = p.tips[j] if not p.reason else None
-            per_view.append(prepare_view(m, tip, float(p.theta[j]), fs.silhouette.window, fs.loss, fs.silhouette.sigma))
+            per_view.append(prepare_view(m, tip, float(p.theta[j]), fs.silhouette.window, fs.loss,
+                                         fs.silhouette.sigma, full_mask=p.full[j] if p.full else None))
         views.append(stack(per_view))
     views = stack(views)
     ok = np.array([not p.reason for p in preps])
@@ -276,6 +283,13 @@ def label_chunk(
     target = np.asarray(views.mask)
     q = settings.quality
     max_jump = q.max_jump_mm * 30.0 / max(session.fps, 1e-6)
+    fitted = [i for i, p in enumerate(preps) if not p.reason and np.all(np.isfinite(tip3d[i]))]
+    jump = {}
+    for k, i in enumerate(fitted):
+        before = tip3d[fitted[k - 1]] if k > 0 else previous_tip
+        after = tip3d[fitted[k + 1]] if k + 1 < len(fitted) else None
+        d = [np.linalg.norm(tip3d[i] - x) for x in (before, after) if x is not None]
+        jump[i] = min(d) if d else 0.0
     rows = []
     for i, p in enumerate(preps):
         base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
@@ -286,7 +300,7 @@ def label_chunk(
         ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
         tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
         reasons = []
-        if result[i] != 0:
+        if result_name(result[i]) not in ("successful", "max_steps_reached", "nonlinear_max_steps_reached"):
             reasons.append(f"solver: {result_name(result[i])}")
         if not np.all(np.isfinite(tip3d[i])) or not np.isfinite(loss[i]):
             reasons.append("solver: non-finite pose")
@@ -295,11 +309,9 @@ def label_chunk(
                 reasons.append(f"IoU {v} {ious[j]:.2f} < {q.min_iou}")
             if tip_err[j] > q.max_tip_error_px:
                 reasons.append(f"tip error {v} {tip_err[j]:.1f} px > {q.max_tip_error_px}")
-        if previous_tip is not None and np.linalg.norm(tip3d[i] - previous_tip) > max_jump:
-            reasons.append(f"jump {np.linalg.norm(tip3d[i] - previous_tip):.1f} mm > {max_jump:.1f}")
+        if jump.get(i, 0.0) > max_jump:
+            reasons.append(f"jump {jump[i]:.1f} mm > {max_jump:.1f}")
         accepted = not reasons
-        if accepted:
-            previous_tip = tip3d[i]
         rows.append(make_row(
             **base, rotation=R[i].reshape(9), translation=t[i], tip=tip3d[i], tip_2d_rear=p.tips[0],
             tip_2d_top=p.tips[1], iou_rear=ious[0], iou_top=ious[1], loss=float(loss[i]), steps=int(steps[i]),
@@ -307,7 +319,7 @@ def label_chunk(
             reason="; ".join(reasons), result=result_name(result[i]),
         ))
     refined = {p.stem: p.refined for p in preps if p.refined}
-    return rows, refined, previous_tip
+    return rows, refined, (tip3d[fitted[-1]] if fitted else previous_tip)
 
 
 def _nan2(x):

@@ -50,6 +50,11 @@ class LossSettings:
             its soft silhouette is 0.75 on the true boundary and ~1 px wider at 0.5
             (σ = 1): against a binary mask the optimum shrinks the silhouette, tilting and
             pushing the phalanx away from the cameras by about a millimetre.
+        uncertain_beyond: finger pixels (of the mask before the θ cut) farther than this
+            fraction of θ from the tip are left out of every term: whether they belong to
+            the distal phalanx is exactly what the cut guesses, and fitting the cut's arc
+            tilted the fits by ~8° and moved tips by ~0.5 mm on synthetic sessions.
+            ``None`` fits the refined mask everywhere, as the paper does.
     """
 
     alpha: float = 1.0
@@ -57,6 +62,7 @@ class LossSettings:
     weight: str = "paper"
     tip_gain: float = 2.0
     target: str = "matched"
+    uncertain_beyond: float | None = 0.8
 
     def __post_init__(self):
         if self.weight not in ("paper", "tip"):
@@ -71,6 +77,7 @@ class ViewTargets(eqx.Module):
     Attributes:
         mask: ``(S, S)`` refined mask box-averaged onto the samples, in ``[0, 1]``.
         weight: ``(S, S)`` the weight map ``w`` at the samples.
+        care: ``(S, S)`` 1 where the samples count, 0 where the target is uncertain.
         origin: ``(2,)`` view-pixel position of sample ``[0, 0]``.
         scale: ``()`` sample pitch in view px.
         tip: ``(2,)`` the detected 2D tip (view px).
@@ -83,6 +90,7 @@ class ViewTargets(eqx.Module):
 
     mask: Float[Array, "S S"]
     weight: Float[Array, "S S"]
+    care: Float[Array, "S S"]
     origin: Float[Array, "2"]
     scale: Float[Array, ""]
     tip: Float[Array, "2"]
@@ -151,6 +159,7 @@ def prepare_view(
     sigma: float = 1.0,
     origin=None,
     scale: int | None = None,
+    full_mask: np.ndarray | None = None,
 ) -> ViewTargets:
     """Targets of one view from its refined mask ``(H, W)`` and 2D tip (NumPy, outside jit).
 
@@ -158,12 +167,19 @@ def prepare_view(
     and ``scale`` are given. With ``settings.target == "matched"`` sample ``[i, j]`` is
     :func:`matched_target` (at ``sigma``, px²) at view pixel ``origin + scale · (j, i)``,
     as the silhouette is sampled; a binary target averages the ``scale × scale`` pixels
-    around it instead.
+    around it instead. ``full_mask``, the mask before the θ cut, marks which pixels
+    ``settings.uncertain_beyond`` leaves out.
     """
     m = np.asarray(mask, np.float32)
     if m.ndim != 2:
         raise ValueError(f"mask must be 2-D (H, W), got shape {m.shape}")
     H, W = m.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    care_full = np.ones((H, W), np.float32)
+    tip_ok = tip_uv is not None and np.all(np.isfinite(tip_uv))
+    if full_mask is not None and settings.uncertain_beyond is not None and tip_ok:
+        far = np.hypot(xx - tip_uv[0], yy - tip_uv[1]) > settings.uncertain_beyond * theta_px
+        care_full[(np.asarray(full_mask) > 0) & far] = 0.0
     if origin is None or scale is None:
         origin, scale = choose_window(m > 0.5, window)
     origin = np.round(np.asarray(origin, np.float64))
@@ -174,12 +190,16 @@ def prepare_view(
         m = matched_target(m, sigma)
         ox, oy = int(origin[0]), int(origin[1])
         sampled = np.pad(m, pad)[oy + pad : oy + pad + n : s, ox + pad : ox + pad + n : s]
+        care = np.pad(care_full, pad)[oy + pad : oy + pad + n : s, ox + pad : ox + pad + n : s]
         ox, oy = ox - s // 2, oy - s // 2  # blocks around the samples, for the sums below
     else:
         ox, oy = (int(round(o - (s - 1) / 2.0)) for o in origin)  # first pixel of block [0, 0]
         block = np.pad(m, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
         sampled = block.reshape(window, s, window, s).mean(axis=(1, 3))
-    # Column / row sums over the whole view, grouped by the samples' columns / rows.
+        cblock = np.pad(care_full, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
+        care = (cblock.reshape(window, s, window, s).min(axis=(1, 3)))
+    # Column / row sums over the whole view (counted pixels), grouped by the samples' columns / rows.
+    m = m * care_full
     colsum = np.pad(m.sum(axis=0), pad)
     rowsum = np.pad(m.sum(axis=1), pad)
     col_t = colsum[ox + pad : ox + pad + n].reshape(window, s).sum(1)
@@ -189,7 +209,6 @@ def prepare_view(
     uu, vv = np.meshgrid(jj, ii)
     w = weight_map(uu, vv, tip_uv, theta_px, settings)
     # What the window cannot see: mask pixels outside it (rendered 0 there).
-    yy, xx = np.mgrid[0:H, 0:W]
     inside = (xx >= ox) & (xx < ox + n) & (yy >= oy) & (yy < oy + n)
     w_full = weight_map(xx.astype(np.float64), yy.astype(np.float64), tip_uv, theta_px, settings)
     outside_sil = float(np.sum((w_full * m)[~inside] ** 2))
@@ -198,10 +217,10 @@ def prepare_view(
     row_out = rowsum[pad:-pad].copy()
     row_out[max(oy, 0) : max(oy + n, 0)] = 0.0
     outside_dist = settings.alpha * (np.sum(col_out**2) / W + np.sum(row_out**2) / H)
-    tip_ok = tip_uv is not None and np.all(np.isfinite(tip_uv))
     return ViewTargets(
         mask=jnp.asarray(sampled, jnp.float32),
         weight=jnp.asarray(w, jnp.float32),
+        care=jnp.asarray(care, jnp.float32),
         origin=jnp.asarray(origin, jnp.float32),
         scale=jnp.asarray(float(s), jnp.float32),
         tip=jnp.asarray(tip_uv if tip_ok else (0.0, 0.0), jnp.float32),
@@ -244,10 +263,11 @@ def view_residuals(
     """Residuals of one view: silhouette ``S²``, distribution ``2S``, tip ``2``."""
     s = target.scale
     W, H = target.image_size
-    sil = (s * target.weight * (A - target.mask)).ravel()
+    sil = (s * target.weight * target.care * (A - target.mask)).ravel()
     mass = s * s
-    col = (mass * A.sum(0) - target.col_target) / jnp.sqrt(s * W)
-    row = (mass * A.sum(1) - target.row_target) / jnp.sqrt(s * H)
+    counted = target.care * A
+    col = (mass * counted.sum(0) - target.col_target) / jnp.sqrt(s * W)
+    row = (mass * counted.sum(1) - target.row_target) / jnp.sqrt(s * H)
     dist = math.sqrt(settings.alpha) * jnp.concatenate([col, row])
     tip = math.sqrt(settings.beta) * target.tip_valid * (tip_uv - target.tip)
     return jnp.concatenate([sil, dist, tip])

@@ -188,8 +188,10 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
     if motion == "tap":
         phase = (k % 24) / 24.0
         z = 4.0 + 16.0 * np.clip(np.abs(np.cos(np.pi * phase)) * 1.3 - 0.3, 0.0, None)
-        hold = (k // 24).astype(float)  # the finger rests over one target per tap
-        cx = x0 + 12.0 * np.sin(1.7 * hold + 0.3 * np.sin(2 * np.pi * phase))
+        # One target per tap; the finger moves on to the next while it is lifted.
+        hold = k // 24 + np.clip((phase - 0.7) / 0.3, 0.0, 1.0)
+        hold = np.floor(hold) + 0.5 - 0.5 * np.cos(np.pi * (hold - np.floor(hold)))
+        cx = x0 + 12.0 * np.sin(1.7 * hold)
         cy = -72.0 + 22.0 * np.cos(1.1 * hold)
     elif motion == "hover":
         z = 18.0 + 8.0 * np.sin(2 * np.pi * k / 80.0)

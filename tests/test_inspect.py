@@ -1,0 +1,213 @@
+"""Inspection: overlays, contact sheets, plots and the HTML page of a dataset.
+
+The dataset here is written directly from a synthetic session's ground truth (no fitting),
+so every layer has a known right answer: the fitted silhouette is the true distal phalanx
+(drawn independently by OpenCV polygon fill in :mod:`autolabel.synth`), the projected tip is
+the truth's ``tip_2d`` (``cv2.projectPoints``).
+"""
+
+from __future__ import annotations
+
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from autolabel import synth
+from autolabel.datasets import DatasetError, DatasetWriter, make_row, mesh_metadata
+from autolabel.inspect import (
+    MASK_RGB,
+    SILHOUETTE_RGB,
+    TIP_EST_RGB,
+    TIP_PROJ_RGB,
+    contact_sheet,
+    draw_fit_overlay,
+    fit_figure,
+    frame_layers,
+    frustum_corners,
+    inspect_dataset,
+    load_fits,
+    mirror_planes,
+    select_frames,
+    worst_frames,
+)
+from autolabel.label import LabelSettings
+from autolabel.meshes import builtin
+
+VIEWS = ("rear", "top")
+N_FRAMES = 5  # after one frame without a finger
+
+
+def _write_dataset(tmp_path, mesh_meta=None, name="truth.parquet"):
+    truth = synth.make_session(tmp_path / "s1", "right", "index", "tap", N_FRAMES, no_finger_frames=1, seed=3)
+    rig = synth.paper_rig()
+    mesh = builtin("index")
+    meta = {
+        "settings": LabelSettings().to_json(),
+        "mesh": {"index": mesh_meta or mesh_metadata(mesh)},
+        "rig": {"s1": rig.to_json()},
+        "version": "test",
+    }
+    out = tmp_path / name
+    rng = np.random.default_rng(0)
+    with DatasetWriter(out, meta) as w:
+        rows = []
+        for i, stem in enumerate(truth.stems):
+            base = dict(session="s1", frame=stem, index=i, hand="right", digit="index",
+                        session_path=str(truth.path))
+            if not truth.present[i]:
+                rows.append(make_row(**base, label="no_finger", reason="no finger"))
+                continue
+            masks = {v: w.write_mask("s1", v, stem, truth.distal_mask[i, j]) for j, v in enumerate(VIEWS)}
+            # A detected 2D tip a few px off the truth, as tip detection gives.
+            est = truth.tip_2d[i] + rng.uniform(-3, 3, (2, 2))
+            accepted = i % 2 == 1
+            rows.append(make_row(
+                **base, rotation=truth.rotation[i], translation=truth.translation[i], tip=truth.tip[i],
+                tip_2d_rear=est[0], tip_2d_top=est[1], iou_rear=0.95 - 0.02 * i, iou_top=0.9 + 0.01 * i,
+                loss=10.0 * i, steps=5 + i, tip_error_2d_rear=1.0, tip_error_2d_top=2.0, accepted=accepted,
+                reason="" if accepted else "IoU rear 0.75 < 0.8", mask_rear=masks["rear"], mask_top=masks["top"],
+            ))
+        w.write_chunk("s1", 0, rows, metadata={"rig": rig.to_json()})
+    return out, truth
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return _write_dataset(tmp_path_factory.mktemp("inspect"))
+
+
+def _iou(a, b):
+    return np.logical_and(a, b).sum() / np.logical_or(a, b).sum()
+
+
+def test_layers_match_the_independent_truth(dataset):
+    path, truth = dataset
+    fits = load_fits(path)
+    assert fits.notes == []
+    for i in (1, 4):
+        layers = frame_layers(fits, i)
+        for j, v in enumerate(VIEWS):
+            L = layers[v]
+            # Projected 3D tip = the truth's cv2.projectPoints tip.
+            np.testing.assert_allclose(L.tip_proj, truth.tip_2d[i, j], atol=0.02)
+            # Our rasterizer at the true pose, thresholded, against OpenCV polygon fill.
+            assert _iou(L.silhouette >= 0.5, truth.distal_mask[i, j]) > 0.9
+            assert np.array_equal(L.mask > 0, truth.distal_mask[i, j])
+            assert L.image.shape == (256, 256, 3)
+    empty = frame_layers(fits, 0)
+    assert all(empty[v].silhouette is None and empty[v].tip_proj is None and empty[v].mask is None for v in VIEWS)
+
+
+def test_overlay_marks_the_tips_and_outlines():
+    img = np.full((64, 64, 3), 90, np.uint8)
+    mask = np.zeros((64, 64), bool)
+    mask[20:40, 10:30] = True
+    sil = np.zeros((64, 64), np.float32)
+    sil[22:42, 12:32] = 1.0
+    for scale in (1, 3):
+        out = draw_fit_overlay(img, mask, sil, tip_est=(50.0, 10.0), tip_proj=(45.0, 52.0), scale=scale)
+        assert out.shape == (64 * scale, 64 * scale, 3)
+        px = lambda u, v: tuple(out[int(round((v + 0.5) * scale - 0.5)), int(round((u + 0.5) * scale - 0.5))])  # noqa: E731
+        assert px(45.0, 52.0) == TIP_PROJ_RGB
+        assert px(50.0, 10.0) == TIP_EST_RGB  # the cross's centre
+        assert px(52.0, 10.0) == TIP_EST_RGB  # and its arm
+        # Tint inside the mask (away from the outline), untouched background elsewhere.
+        inside = np.array(px(15.0, 25.0), float)
+        assert np.all(np.abs(inside - (0.65 * 90 + 0.35 * np.array(MASK_RGB))) <= 1)
+        assert px(5.0, 5.0) == (90, 90, 90)
+        # The silhouette outline runs along the 0.5 level set (rows 22..41, cols 12..31).
+        outline = np.all(out == SILHOUETTE_RGB, axis=2)
+        ys, xs = np.nonzero(outline)
+        u, v = (xs + 0.5) / scale - 0.5, (ys + 0.5) / scale - 0.5
+        assert len(xs) > 40
+        assert np.all((u > 10.5) & (u < 32.5) & (v > 20.5) & (v < 42.5))
+        assert not outline[int((32 + 0.5) * scale), int((22 + 0.5) * scale)]  # the interior is not outlined
+    # NaN / None layers are skipped.
+    out = draw_fit_overlay(img, None, None, tip_est=(np.nan, np.nan), tip_proj=None)
+    assert np.array_equal(out, img)
+
+
+def test_inspect_dataset_writes_the_page(dataset, tmp_path):
+    path, truth = dataset
+    page = inspect_dataset(path, tmp_path / "out", worst=3)
+    assert page == tmp_path / "out" / "index.html"
+    text = page.read_text()
+    links = re.findall(r"src='([^']+)'", text)
+    for expected in ("sheet_highest_loss.png", "sheet_lowest_IoU.png", "sheet_rejected.png", "timeline_s1.png",
+                     "histograms.png", "trajectory.png"):
+        assert expected in links
+    for link in links:
+        assert not link.startswith("/") and "://" not in link  # relative links only
+        img = cv2.imread(str(page.parent / link))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+        assert img.std() > 10, f"{link} looks blank"
+    # Highest loss first: frames 5, 4, 3 (loss 10·i); rejected: fitted ones first, the empty frame last.
+    assert text.index("000005") < text.index("000004")
+    assert "no finger" in text
+    sheet = cv2.cvtColor(cv2.imread(str(page.parent / "sheet_highest_loss.png")), cv2.COLOR_BGR2RGB)
+    for colour in (TIP_PROJ_RGB, SILHOUETTE_RGB):
+        assert np.all(sheet == colour, axis=2).sum() > 50, colour
+
+
+def test_frames_argument_and_the_figure(dataset, tmp_path):
+    path, truth = dataset
+    page = inspect_dataset(path, tmp_path / "sel", frames=[("s1", "000002"), "000003"])
+    assert "sheet_selected.png" in page.read_text()
+    with pytest.raises(DatasetError, match="000099"):
+        inspect_dataset(path, tmp_path / "bad", frames=["000099"])
+    fits = load_fits(path)
+    fig = fit_figure(fits, ("s1", "000002"), truth_tip=truth.tip[2])
+    assert len(fig.axes) == 4
+    assert "error 0.00 mm" in fig.get_suptitle()
+
+
+def test_selection_and_worst_frames(dataset):
+    path, _ = dataset
+    a = load_fits(path).arrays
+    assert select_frames(a, ["000002", ("s1", "000004"), "s1/000001", 3]) == [2, 4, 1, 3]
+    with pytest.raises(DatasetError):
+        select_frames(a, [("s2", "000001")])
+    groups = worst_frames(a, k=2)
+    assert groups["highest loss"] == [5, 4]
+    assert groups["lowest IoU"] == [5, 4]  # min(iou_rear, iou_top) falls with i
+    rejected = worst_frames(a, k=10)["rejected"]
+    assert rejected == [4, 2, 0]  # fitted rejects by loss, then the frame never fitted
+
+
+def test_unknown_mesh_is_noted(tmp_path):
+    meta = dict(mesh_metadata(builtin("index")), name="scanned_index", sha1="0" * 40)
+    path, _ = _write_dataset(tmp_path, meta)
+    fits = load_fits(path)
+    assert fits.meshes["index"] is None and "not built in" in fits.notes[0]
+    layers = frame_layers(fits, 1)
+    assert layers["rear"].silhouette is None and layers["rear"].tip_proj is not None
+    page = inspect_dataset(path, tmp_path / "out", worst=2)
+    assert "not built in" in page.read_text()
+    # The caller's mesh draws them.
+    assert frame_layers(load_fits(path, mesh=builtin("index")), 1)["rear"].silhouette is not None
+
+
+def test_contact_sheet_layout():
+    cells = [([np.zeros((30, 40, 3), np.uint8)] * 2, ["a", "b"], k % 2 == 0) for k in range(5)]
+    sheet = contact_sheet(cells, cols=2)
+    assert sheet.shape[0] > 3 * 30 and sheet.shape[1] > 2 * 80
+
+
+def test_mirrors_and_frusta_of_the_paper_rig():
+    rig = synth.paper_rig()
+    planes = mirror_planes(rig)
+    top = planes["top"]
+    assert abs(top["point"][2] - synth.TOP_MIRROR_Z_MM) < 1e-3 and top["angle_deg"] < 1e-3
+    # Reflecting the front camera in each mirror gives the virtual camera.
+    c = np.array(synth.FRONT_CAMERA_MM)
+    for v in VIEWS:
+        p, n = planes[v]["point"], planes[v]["normal"]
+        reflected = c - 2 * ((c - p) @ n) * n
+        np.testing.assert_allclose(reflected, np.asarray(rig[v].center_mm), atol=1e-3)
+        corners = frustum_corners(rig[v], 100.0)
+        R, t = np.asarray(rig[v].R, float), np.asarray(rig[v].t, float)
+        uv, _ = cv2.projectPoints(corners, cv2.Rodrigues(R)[0], t, np.asarray(rig[v].K, float), None)
+        np.testing.assert_allclose(uv.reshape(4, 2), [[-0.5, -0.5], [255.5, -0.5], [255.5, 255.5], [-0.5, 255.5]], atol=1e-3)
+        np.testing.assert_allclose((corners @ R.T + t)[:, 2], 100.0, atol=1e-3)
