@@ -669,9 +669,8 @@ def frame_problem(session, stem: str, settings=None, mesh: Mesh | None = None, m
 
     Raises ValueError when the frame cannot be fitted (the front end's reason).
     """
-    from .fit import geometric_init, stack
-    from .label import LabelSettings, MaskSource, Session, open_session, prepare_frame
-    from .losses import MeshArrays, prepare_view
+    from .label import LabelSettings, MaskSource, Session, frame_targets, open_session, prepare_frame
+    from .losses import MeshArrays
 
     session = session if isinstance(session, Session) else open_session(session)
     settings = settings or LabelSettings()
@@ -680,24 +679,11 @@ def frame_problem(session, stem: str, settings=None, mesh: Mesh | None = None, m
     prep = prepare_frame(stem, {v: masks[v][stem] for v in VIEWS}, session, mesh, settings)
     if prep.reason:
         raise ValueError(f"{session.path}: frame {stem} is not fitted: {prep.reason}")
-    fs = settings.fit
-    full = getattr(prep, "full", None) or [None, None]
-    extra = [{"full_mask": full[j]} if full[j] is not None else {} for j in range(2)]
-    views = stack([
-        prepare_view(prep.refined[j], prep.tips[j], float(prep.theta[j]), fs.silhouette.window, fs.loss,
-                     fs.silhouette.sigma, **extra[j])
-        for j in range(2)
-    ])
-    cams_list = [session.rig[v] for v in VIEWS]
-    cameras = session.rig.stacked(VIEWS)
     arrays = MeshArrays.from_mesh(mesh)
-    if session.digit == "index":
-        default_axis = np.array([0.0, 1.0, 0.0])
-    else:
-        default_axis = np.array([1.0 if session.hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2)
-    init = geometric_init(arrays, cams_list, cameras, stack([views]), prep.tips[None], prep.axes[None],
-                          np.array([True]), default_axis, fs)
-    return FrameProblem(stem, prep, views, cameras, arrays, jax.tree.map(lambda x: x[0], init))
+    frames = frame_targets([prep], session, arrays, settings)
+    first = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
+    views, init, cameras = first(frames.views), first(frames.init), session.rig.stacked(VIEWS)
+    return FrameProblem(stem, prep, views, cameras, arrays, init)
 
 
 # ----------------------------------------------------------------------------- plots

@@ -235,24 +235,48 @@ def render_windows(poses: Pose, mesh: MeshArrays, cameras, views: ViewTargets, s
     return jax.vmap(frame)(poses, views)
 
 
+def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+    """Distance (mm) from each fitted tip ``(N, 3)`` to the nearer of its fitted neighbours.
+
+    ``previous`` is the fitted tip just before the first frame (or ``None``); frames without
+    a fitted neighbour, and unfitted frames, get 0.
+    """
+    out = np.zeros(len(tips))
+    idx = np.flatnonzero(fitted)
+    for k, i in enumerate(idx):
+        before = tips[idx[k - 1]] if k > 0 else previous
+        after = tips[idx[k + 1]] if k + 1 < len(idx) else None
+        d = [np.linalg.norm(tips[i] - x) for x in (before, after) if x is not None]
+        out[i] = min(d) if d else 0.0
+    return out
+
+
+def quality_reasons(result: str, finite: bool, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0) -> list[str]:
+    """Why a fit should not be used (empty: accepted), view order (rear, top)."""
+    reasons = []
+    if result not in ("successful", "max_steps_reached", "nonlinear_max_steps_reached"):
+        reasons.append(f"solver: {result}")
+    if not finite:
+        reasons.append("solver: non-finite pose")
+    for v, value, err in zip(VIEWS, ious, tip_errors_px):
+        if not value >= q.min_iou:
+            reasons.append(f"IoU {v} {value:.2f} < {q.min_iou}")
+        if not err <= q.max_tip_error_px:
+            reasons.append(f"tip error {v} {err:.1f} px > {q.max_tip_error_px}")
+    max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
+    if jump_mm > max_jump:
+        reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
+    return reasons
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
 
 
-def label_chunk(
-    session: Session, stems: Sequence[str], masks, mesh: Mesh, mesh_arrays: MeshArrays,
-    settings: LabelSettings, previous_tip: np.ndarray | None,
-) -> tuple[list[dict], dict, np.ndarray | None]:
-    """Rows for one chunk of consecutive frames, refined masks, and the last fitted tip.
-
-    ``previous_tip`` is the previous chunk's last fitted tip (for the jump check).
-    """
+def frame_targets(preps: Sequence[FramePrep], session: Session, mesh_arrays: MeshArrays, settings: LabelSettings) -> FrameTargets:
+    """The fit's inputs for prepared frames: per-view targets, geometric start poses, validity."""
     fs = settings.fit
-    cams = session.rig.stacked(VIEWS)
-    cams_list = [session.rig[v] for v in VIEWS]
-    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, session, mesh, settings) for s in stems]
-    n = len(stems)
     h, w = session.rig["rear"].image_size[1], session.rig["rear"].image_size[0]
     empty = np.zeros((h, w), bool)
     views = []
@@ -268,9 +292,29 @@ def label_chunk(
     ok = np.array([not p.reason for p in preps])
     tips_uv = np.stack([p.tips for p in preps])
     axes_uv = np.stack([p.axes for p in preps])
-    default_axis = np.array([0.0, 1.0, 0.0]) if session.digit == "index" else np.array([1.0 if session.hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2)
-    init = geometric_init(mesh_arrays, cams_list, cams, views, np.nan_to_num(tips_uv), axes_uv, ok, default_axis, fs)
-    frames = FrameTargets(views, init, jnp.asarray(ok))
+    if session.digit == "index":
+        default_axis = np.array([0.0, 1.0, 0.0])
+    else:  # a thumb reaches across the screen from its hand's side
+        default_axis = np.array([1.0 if session.hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2)
+    cams_list = [session.rig[v] for v in VIEWS]
+    init = geometric_init(mesh_arrays, cams_list, session.rig.stacked(VIEWS), views, np.nan_to_num(tips_uv),
+                          axes_uv, ok, default_axis, fs)
+    return FrameTargets(views, init, jnp.asarray(ok))
+
+
+def label_chunk(
+    session: Session, stems: Sequence[str], masks, mesh: Mesh, mesh_arrays: MeshArrays,
+    settings: LabelSettings, previous_tip: np.ndarray | None,
+) -> tuple[list[dict], dict, np.ndarray | None]:
+    """Rows for one chunk of consecutive frames, refined masks, and the last fitted tip.
+
+    ``previous_tip`` is the previous chunk's last fitted tip (for the jump check).
+    """
+    fs = settings.fit
+    cams = session.rig.stacked(VIEWS)
+    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, session, mesh, settings) for s in stems]
+    frames = frame_targets(preps, session, mesh_arrays, settings)
+    views = frames.views
     out = fit_sequence(mesh_arrays, cams, frames, fs)
     A, tip_proj = render_windows(out.pose, mesh_arrays, cams, views, fs.silhouette)
     A, tip_proj = np.asarray(A), np.asarray(tip_proj)
@@ -282,14 +326,8 @@ def label_chunk(
     result = np.asarray(out.result)
     target = np.asarray(views.mask)
     q = settings.quality
-    max_jump = q.max_jump_mm * 30.0 / max(session.fps, 1e-6)
-    fitted = [i for i, p in enumerate(preps) if not p.reason and np.all(np.isfinite(tip3d[i]))]
-    jump = {}
-    for k, i in enumerate(fitted):
-        before = tip3d[fitted[k - 1]] if k > 0 else previous_tip
-        after = tip3d[fitted[k + 1]] if k + 1 < len(fitted) else None
-        d = [np.linalg.norm(tip3d[i] - x) for x in (before, after) if x is not None]
-        jump[i] = min(d) if d else 0.0
+    fitted = np.array([not p.reason and bool(np.all(np.isfinite(tip3d[i]))) for i, p in enumerate(preps)])
+    jumps = neighbour_jumps(tip3d, fitted, previous_tip)
     rows = []
     for i, p in enumerate(preps):
         base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
@@ -299,18 +337,8 @@ def label_chunk(
             continue
         ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
         tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
-        reasons = []
-        if result_name(result[i]) not in ("successful", "max_steps_reached", "nonlinear_max_steps_reached"):
-            reasons.append(f"solver: {result_name(result[i])}")
-        if not np.all(np.isfinite(tip3d[i])) or not np.isfinite(loss[i]):
-            reasons.append("solver: non-finite pose")
-        for j, v in enumerate(VIEWS):
-            if ious[j] < q.min_iou:
-                reasons.append(f"IoU {v} {ious[j]:.2f} < {q.min_iou}")
-            if tip_err[j] > q.max_tip_error_px:
-                reasons.append(f"tip error {v} {tip_err[j]:.1f} px > {q.max_tip_error_px}")
-        if jump.get(i, 0.0) > max_jump:
-            reasons.append(f"jump {jump[i]:.1f} mm > {max_jump:.1f}")
+        finite = bool(np.all(np.isfinite(tip3d[i])) and np.isfinite(loss[i]))
+        reasons = quality_reasons(result_name(result[i]), finite, ious, tip_err, jumps[i], q, session.fps)
         accepted = not reasons
         rows.append(make_row(
             **base, rotation=R[i].reshape(9), translation=t[i], tip=tip3d[i], tip_2d_rear=p.tips[0],
@@ -319,7 +347,8 @@ def label_chunk(
             reason="; ".join(reasons), result=result_name(result[i]),
         ))
     refined = {p.stem: p.refined for p in preps if p.refined}
-    return rows, refined, (tip3d[fitted[-1]] if fitted else previous_tip)
+    last = np.flatnonzero(fitted)
+    return rows, refined, (tip3d[last[-1]] if len(last) else previous_tip)
 
 
 def _nan2(x):
