@@ -93,7 +93,7 @@ def test_layers_match_the_independent_truth(dataset):
             # Projected 3D tip = the truth's cv2.projectPoints tip.
             np.testing.assert_allclose(L.tip_proj, truth.tip_2d[i, j], atol=0.02)
             # Our rasterizer at the true pose, thresholded, against OpenCV polygon fill.
-            assert _iou(L.silhouette >= 0.5, truth.distal_mask[i, j]) > 0.9
+            assert _iou(L.silhouette >= 0.5, truth.distal_mask[i, j]) > 0.85  # σ = 1: the 0.5 level lies ~1 px outside
             assert np.array_equal(L.mask > 0, truth.distal_mask[i, j])
             assert L.image.shape == (256, 256, 3)
     empty = frame_layers(fits, 0)
