@@ -47,7 +47,11 @@ class SessionError(ValueError):
 
 @dataclass(frozen=True)
 class QualitySettings:
-    """Thresholds that accept or reject a fit (defaults measured on noisy synthetic sessions).
+    """Thresholds that accept or reject a fit.
+
+    Defaults from ``benchmarks/bench_flags.py`` (six noisy synthetic sessions, 120 fits, 7 of
+    them > 5 mm off): they reject 71 % of the bad fits and 12 % of the good ones. No point
+    of the grid met both ≥ 90 % and ≤ 5 %: IoU with a noisy mask separates poorly.
 
     Attributes:
         min_iou: the fitted silhouette's IoU with the refined mask, in each view.
@@ -57,9 +61,9 @@ class QualitySettings:
             a spike, not a fast motion, since a real motion stays near one neighbour.
     """
 
-    min_iou: float = 0.8
+    min_iou: float = 0.6
     max_tip_error_px: float = 6.0
-    max_jump_mm: float = 12.0
+    max_jump_mm: float = 8.0
 
 
 @dataclass(frozen=True)
