@@ -28,7 +28,10 @@ def _label_settings(args):
     from .label import LabelSettings
 
     fit = FitSettings(solver=args.solver, lanes=args.lanes)
-    return dataclasses.replace(LabelSettings(), fit=fit)
+    chunk = args.chunk if args.chunk is not None else LabelSettings().chunk
+    if chunk < 1:
+        raise ValueError(f"--chunk must be at least 1, got {chunk}")
+    return dataclasses.replace(LabelSettings(), fit=fit, chunk=chunk)
 
 
 def cmd_label(args) -> int:
@@ -132,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue an interrupted run into --out")
     s.add_argument("--solver", default="lm", choices=("lm", "gn", "bfgs", "gd"))
     s.add_argument("--lanes", type=int, default=1, help="chunks solved side by side (vmap); >1 pays off on a GPU")
+    s.add_argument("--chunk", type=int, help="frames per chunk: one part file each, the unit that --resume keeps "
+                                             "(default 32)")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_label)
 

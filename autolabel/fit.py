@@ -245,7 +245,14 @@ def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> Fi
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _fit_chunks(mesh, cameras, chunks: FrameTargets, settings: FitSettings) -> FitOutput:
-    """``(L, C, ...)``: ``L`` lanes of ``C``-frame chunks, vmapped over lanes."""
+    """``(L, C, ...)``: ``L`` lanes of ``C``-frame chunks, vmapped over lanes.
+
+    One lane is not vmapped: under ``vmap`` the ``lax.cond`` that skips invalid (padding,
+    no-finger) frames becomes a select that solves them too (measured 6× slower).
+    """
+    if chunks.valid.shape[0] == 1:
+        out = _scan_chunk(mesh, cameras, jax.tree.map(lambda x: x[0], chunks), settings)
+        return jax.tree.map(lambda x: x[None], out)
     return jax.vmap(lambda c: _scan_chunk(mesh, cameras, c, settings))(chunks)
 
 

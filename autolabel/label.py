@@ -424,6 +424,10 @@ def label_sessions(
             masks (default :class:`~autolabel.segment.BackgroundSkinSegmenter`).
     """
     t0 = time.perf_counter()
+    if settings.fit.chunk > settings.chunk:
+        # Warm starts never cross a dataset chunk (each is fitted on its own): a longer fit
+        # chunk would only solve padding.
+        settings = dataclasses.replace(settings, fit=dataclasses.replace(settings.fit, chunk=settings.chunk))
     opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
     names = [s.name for s in opened]
     if len(set(names)) != len(names):
@@ -459,7 +463,7 @@ def label_sessions(
                     if row["frame"] in refined:
                         for j, v in enumerate(VIEWS):
                             row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
-                writer.write_chunk(s.name, c, rows, metadata={"rig": s.rig.to_json()})
+                writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
                 frames += len(rows)
                 accepted += sum(bool(r["accepted"]) for r in rows)
                 if bar:

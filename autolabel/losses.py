@@ -146,8 +146,9 @@ def choose_window(mask: np.ndarray, window: int, fill: float = 0.75) -> tuple[np
     extent = max(xs.max() - xs.min(), ys.max() - ys.min()) + 1
     scale = max(1, int(math.ceil(extent / (fill * window))))
     center = np.array([(xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0])
-    origin = np.round(center - scale * (window - 1) / 2.0)
-    return origin, scale
+    # Samples sit at the centres of whole-pixel blocks: half-integer origins for even pitches.
+    first = np.round(center - scale * window / 2.0)
+    return first + (scale - 1) / 2.0, scale
 
 
 def prepare_view(
@@ -182,22 +183,21 @@ def prepare_view(
         care_full[(np.asarray(full_mask) > 0) & far] = 0.0
     if origin is None or scale is None:
         origin, scale = choose_window(m > 0.5, window)
-    origin = np.round(np.asarray(origin, np.float64))
     s = int(scale)
+    # Sample [i, j] is the centre of the s × s pixel block starting at (ox + s j, oy + s i).
+    ox, oy = (int(round(o - (s - 1) / 2.0)) for o in np.asarray(origin, np.float64))
+    origin = np.array([ox, oy], np.float64) + (s - 1) / 2.0
     n = window * s
     pad = n + 2
     if settings.target == "matched":
         m = matched_target(m, sigma)
-        ox, oy = int(origin[0]), int(origin[1])
-        sampled = np.pad(m, pad)[oy + pad : oy + pad + n : s, ox + pad : ox + pad + n : s]
-        care = np.pad(care_full, pad)[oy + pad : oy + pad + n : s, ox + pad : ox + pad + n : s]
-        ox, oy = ox - s // 2, oy - s // 2  # blocks around the samples, for the sums below
-    else:
-        ox, oy = (int(round(o - (s - 1) / 2.0)) for o in origin)  # first pixel of block [0, 0]
-        block = np.pad(m, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
-        sampled = block.reshape(window, s, window, s).mean(axis=(1, 3))
-        cblock = np.pad(care_full, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
-        care = (cblock.reshape(window, s, window, s).min(axis=(1, 3)))
+
+    def blocks(img, reduce):
+        b = np.pad(img, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
+        return reduce(b.reshape(window, s, window, s), axis=(1, 3))
+
+    sampled = blocks(m, np.mean)
+    care = blocks(care_full, np.min)
     # Column / row sums over the whole view (counted pixels), grouped by the samples' columns / rows.
     m = m * care_full
     colsum = np.pad(m.sum(axis=0), pad)

@@ -1,0 +1,235 @@
+"""Accuracy and speed of the pose fit on synthetic sessions (prints; asserts nothing).
+
+Sessions: the paper's rig (:func:`autolabel.synth.paper_rig`), tap motion, both hands and
+both digits, with clean masks and with :class:`autolabel.synth.MaskNoise` (a segmenter's
+kind of errors). The figures that count use the realistic path: the session's full-finger
+masks → :func:`autolabel.tips.detect_tips` (2D tips, refined distal masks, θ) →
+:func:`autolabel.losses.prepare_view` → :func:`autolabel.fit.geometric_init` →
+:func:`autolabel.fit.fit_sequence`. The ``truth-tips`` row builds the targets from the
+session's ground truth instead (distal masks, projected tip vertex): it isolates the fitter
+from the mask and tip stages.
+
+Per session and variant: tip-vertex error (median, p95, max, mm), full rotation error
+(geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
+the fit alone after compilation (one chunk is fitted first to compile; the whole session is
+then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
+two stages with ``beta_final=0``, paper weight map, matched target, ``chunk=16``):
+
+* solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
+* ``cold``: ``chunk=1``, every frame from its geometric initialisation;
+* ``one-stage``: ``beta_final=None``, the paper's tip term to the end;
+* ``w=tip``: ``LossSettings(weight="tip")``; ``binary``: ``LossSettings(target="binary")``;
+* ``no-care``: ``LossSettings(uncertain_beyond=None)``, the refined mask fitted everywhere
+  (the paper), instead of leaving out the finger pixels far from the tip;
+* ``no-prior``: no temporal prior on warm-started frames (the paper's independent fits);
+* ``truth-tips``: targets from the ground truth (extra): the exact distal masks and the
+  projected tip vertex, so the same figures for clean and noisy sessions; it measures the
+  fitter alone, not the masks → tips stage.
+
+    python benchmarks/bench_fit.py [--frames 30] [--quick] [--variants base,gn,...]
+
+Runs unchanged on CPU and GPU (timings use ``block_until_ready``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+from autolabel import fit, losses, synth  # noqa: E402
+from autolabel.meshes import builtin  # noqa: E402
+
+TARGET_FPS = 30.0
+MAXED = [c for c in range(0, 32) if "max_steps" in fit.result_name(c)]  # usable: the best iterate
+COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
+VARIANTS = ("base", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior", "truth-tips")
+
+
+def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
+    """Settings of a variant and the source of its targets."""
+    r = dataclasses.replace
+    table = {
+        "base": (base, "detected"),
+        "gn": (r(base, solver="gn"), "detected"),
+        "bfgs": (r(base, solver="bfgs"), "detected"),
+        "gd": (r(base, solver="gd"), "detected"),
+        "cold": (r(base, chunk=1), "detected"),
+        "one-stage": (r(base, beta_final=None), "detected"),
+        "w=tip": (r(base, loss=r(base.loss, weight="tip")), "detected"),
+        "binary": (r(base, loss=r(base.loss, target="binary")), "detected"),
+        "no-care": (r(base, loss=r(base.loss, uncertain_beyond=None)), "detected"),
+        "no-prior": (r(base, prior_per_rad2=0.0, prior_per_mm2=0.0), "detected"),
+        "truth-tips": (base, "truth"),
+    }
+    return table[name]
+
+
+def run_fit(mesh_arrays, cams, frames, settings, compiled: set):
+    """Compile on one call's worth of frames (once per settings), then time the whole session.
+
+    Every session has the same shapes (window, mesh size, chunk), so one compilation serves
+    them all; ``compile_s`` is that first call (compilation plus one chunk), 0 afterwards.
+    """
+    compile_s = 0.0
+    if settings not in compiled:
+        k = min(int(frames.valid.shape[0]), settings.chunk * settings.lanes)
+        head = jax.tree.map(lambda x: x[:k], frames)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit.fit_sequence(mesh_arrays, cams, head, settings).loss)
+        compile_s = time.perf_counter() - t0
+        compiled.add(settings)
+    t0 = time.perf_counter()
+    out = fit.fit_sequence(mesh_arrays, cams, frames, settings)
+    jax.block_until_ready(out.loss)
+    return out, time.perf_counter() - t0, compile_s
+
+
+def fmt_row(cells, widths):
+    return "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=None, help="frames per session (default 30; 12 with --quick)")
+    ap.add_argument("--quick", action="store_true", help="fewer frames, right index + left thumb only")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {VARIANTS}")
+    ap.add_argument("--combos", default=None, help="comma list of hand-digit, e.g. right-index,left-thumb")
+    ap.add_argument("--noise", default="clean,noisy", help="clean, noisy or both")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--window", type=int, default=None, help="silhouette window (default: FitSettings')")
+    args = ap.parse_args(argv)
+    n_frames = args.frames or (12 if args.quick else 30)
+    variants = [v for v in args.variants.split(",") if v]
+    for v in variants:
+        if v not in VARIANTS:
+            ap.error(f"unknown variant {v!r}; choose from {VARIANTS}")
+    combos = COMBOS if not args.quick else (("right", "index"), ("left", "thumb"))
+    if args.combos:
+        combos = tuple(tuple(c.split("-")) for c in args.combos.split(","))
+    noises = [n for n in args.noise.split(",") if n]
+
+    base = fit.FitSettings()
+    if args.window:
+        base = dataclasses.replace(base, silhouette=dataclasses.replace(base.silhouette, window=args.window))
+    print(f"jax {jax.__version__}, devices: {jax.devices()}")
+    print(f"base settings: {base}")
+    print(f"sessions: tap motion, {n_frames} frames, {', '.join('-'.join(c) for c in combos)}; masks {noises}; "
+          f"noise = {synth.MaskNoise()}")
+    print(f"variants: {variants}\n")
+
+    rows = []  # dicts
+    compiled: set = set()
+    tmp = tempfile.TemporaryDirectory(prefix="bench_fit_")
+    for noise_name in noises:
+        noise = synth.MaskNoise() if noise_name == "noisy" else None
+        for hand, digit in combos:
+            truth = synth.make_session(
+                Path(tmp.name) / f"{noise_name}_{hand}_{digit}", hand, digit, "tap", n_frames,
+                noise=noise, seed=args.seed, rgb=False,
+            )
+            rig = C.load_session_rig(truth)
+            cams = rig.stacked(C.VIEWS)
+            mesh = builtin(digit)
+            ma = losses.MeshArrays.from_mesh(mesh)
+            cache = {}
+            for name in variants:
+                settings, source = variant(name, base)
+                key = (settings.loss, settings.silhouette, source)
+                if key not in cache:
+                    t0 = time.perf_counter()
+                    targets = C.build_targets(truth, rig, mesh, settings.loss, settings.silhouette.sigma,
+                                              settings.silhouette.window, source)
+                    t1 = time.perf_counter()
+                    frames = C.init_frames(targets, rig, ma, settings)
+                    jax.block_until_ready(frames.init.rotvec)
+                    cache[key] = (targets, frames, (t1 - t0) / n_frames)
+                targets, frames, prep_s = cache[key]
+                out, fit_s, compile_s = run_fit(ma, cams, frames, settings, compiled)
+                tip_e, rot_e = C.pose_errors(out.pose, truth, mesh)
+                steps = np.asarray(out.steps)
+                res = np.asarray(out.result)
+                usable = (res == 0) | np.isin(res, MAXED)
+                good = targets.ok
+                row = dict(
+                    masks=noise_name, combo=f"{hand}-{digit}", variant=name,
+                    tip_med=np.median(tip_e[good]), tip_p95=np.percentile(tip_e[good], 95), tip_max=tip_e[good].max(),
+                    rot_med=np.median(rot_e[good]), rot_p95=np.percentile(rot_e[good], 95),
+                    steps=steps[good].mean(), fails=int(np.sum(~usable[good])), maxed=float(np.mean(np.isin(res[good], MAXED))),
+                    n=int(good.sum()),
+                    no_tip=int(np.sum(~good)), warm=float(np.asarray(out.warm)[good].mean()),
+                    fps=n_frames / fit_s, compile_s=compile_s, prep_ms=1e3 * prep_s,
+                    tip2d=np.nanmedian(targets.tip_px_error), nan=int(np.sum(~np.isfinite(np.asarray(out.loss)))),
+                    tip_all=tip_e[good], rot_all=rot_e[good], steps_all=steps[good], fit_s=fit_s, frames=n_frames,
+                )
+                rows.append(row)
+                print(fmt_row([
+                    f"{noise_name}/{hand}-{digit}", name, f"tip {row['tip_med']:.3f}/{row['tip_p95']:.3f} mm",
+                    f"rot {row['rot_med']:.2f} deg", f"{row['steps']:.1f} steps", f"fail {row['fails']}/{row['n']}",
+                    f"warm {row['warm']:.2f}", f"{row['fps']:.2f} fps",
+                    f"(compile + 1 chunk {compile_s:.1f} s)" if compile_s else "",
+                ], [20, 10, 22, 14, 11, 10, 9, 10, 26]), flush=True)
+
+    # ------------------------------------------------------------------ tables
+    widths = [20, 10, 7, 7, 7, 7, 7, 6, 6, 6, 5, 6, 7, 7]
+    head = ["session", "variant", "tip med", "p95", "max", "rot med", "p95", "steps", "fail", "maxed", "warm", "fps",
+            "prep ms", "tip2d px"]
+    print("\nper session: tip-vertex error (mm) and rotation error (deg) over frames with both tips; steps per "
+          "frame (both stages); fail = frames with an unusable solver result; maxed = share that ended at "
+          "max_steps (the best iterate is kept); warm = share started from the previous frame; fps = the fit "
+          "alone, after compilation; prep = tips + targets per frame; tip2d = median 2D tip error (px)")
+    print(fmt_row(head, widths))
+    for r in rows:
+        print(fmt_row([
+            f"{r['masks']}/{r['combo']}", r["variant"], f"{r['tip_med']:.3f}", f"{r['tip_p95']:.3f}",
+            f"{r['tip_max']:.3f}", f"{r['rot_med']:.2f}", f"{r['rot_p95']:.2f}", f"{r['steps']:.1f}",
+            f"{r['fails']}/{r['n']}", f"{r['maxed']:.2f}", f"{r['warm']:.2f}", f"{r['fps']:.2f}",
+            f"{r['prep_ms']:.0f}", f"{r['tip2d']:.2f}",
+        ], widths))
+
+    print("\nsummary, frames of all sessions pooled (speed = fps / base fps; steps/base = steps per frame / base's)")
+    widths2 = [8, 10, 7, 7, 7, 7, 7, 7, 8, 7, 7, 10]
+    print(fmt_row(["masks", "variant", "tip med", "p95", "max", "rot med", "p95", "steps", "fails", "fps", "speed",
+                   "steps/base"], widths2))
+    for noise_name in noises:
+        base_rows = [r for r in rows if r["masks"] == noise_name and r["variant"] == "base"]
+        for name in variants:
+            rs = [r for r in rows if r["masks"] == noise_name and r["variant"] == name]
+            if not rs:
+                continue
+            tip = np.concatenate([r["tip_all"] for r in rs])
+            rot = np.concatenate([r["rot_all"] for r in rs])
+            steps = np.concatenate([r["steps_all"] for r in rs]).mean()
+            fps = sum(r["frames"] for r in rs) / sum(r["fit_s"] for r in rs)
+            speed = steps_ratio = float("nan")
+            if base_rows:
+                speed = fps / (sum(r["frames"] for r in base_rows) / sum(r["fit_s"] for r in base_rows))
+                steps_ratio = steps / np.concatenate([r["steps_all"] for r in base_rows]).mean()
+            print(fmt_row([
+                noise_name, name, f"{np.median(tip):.3f}", f"{np.percentile(tip, 95):.3f}", f"{tip.max():.3f}",
+                f"{np.median(rot):.2f}", f"{np.percentile(rot, 95):.2f}", f"{steps:.1f}",
+                f"{sum(r['fails'] for r in rs)}/{sum(r['n'] for r in rs)}", f"{fps:.2f}", f"{speed:.2f}",
+                f"{steps_ratio:.2f}",
+            ], widths2))
+    base_all = [r for r in rows if r["variant"] == "base"]
+    if base_all:
+        fps = sum(r["frames"] for r in base_all) / sum(r["fit_s"] for r in base_all)
+        print(f"\nbase frames/s {fps:.2f} on {jax.devices()[0].platform}: target {TARGET_FPS:.0f} "
+              f"{'met' if fps >= TARGET_FPS else 'NOT met'}")
+    if any(r["nan"] for r in rows):
+        print("non-finite losses:", [(r["masks"], r["combo"], r["variant"], r["nan"]) for r in rows if r["nan"]])
+    tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""Pose fits recover known poses from independently drawn masks.
+
+Ground truth: synthetic sessions whose masks are drawn by OpenCV polygon fill. The
+realistic path is the one tested: full-finger masks → ``tips.detect_tips`` (2D tips,
+refined distal masks, θ) → ``losses.prepare_view`` → ``fit.geometric_init`` →
+``fit.fit_sequence``. A second path builds the targets from the truth itself (distal masks,
+projected tip vertex) as a sanity check of the fitter alone.
+
+Everything is fitted once per module (two compilations: ``chunk=8`` and ``chunk=1``); the
+tests only read the results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from autolabel import fit, losses, synth, tips
+from autolabel.meshes import builtin
+from autolabel.rasterizer import load_rig
+
+VIEWS = ("rear", "top")
+SETTINGS = fit.FitSettings(chunk=8)
+COLD = dataclasses.replace(SETTINGS, chunk=1)
+DEFAULT_AXIS = np.array([0.0, 1.0, 0.0])
+ONE_VIEW_FRAME = 4  # its top mask is wiped: a tip in the rear view only
+
+
+def rotation_error_deg(R_est, R_true):
+    rel = np.einsum("nji,njk->nik", np.asarray(R_est, np.float64), np.asarray(R_true, np.float64))
+    return np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def tip_error_mm(pose, truth, mesh):
+    R, t = np.asarray(pose.rotation, np.float64), np.asarray(pose.translation, np.float64)
+    return np.linalg.norm(np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + t - truth.tip, axis=1)
+
+
+def build_frames(truth, rig, mesh, arrays, source):
+    """FrameTargets of a session, from detected tips (realistic) or from the truth."""
+    n = len(truth.stems)
+    views, tips_uv, axes_uv, ok, reasons = [], np.zeros((n, 2, 2)), np.zeros((n, 2, 2)), np.zeros(n, bool), []
+    for i, stem in enumerate(truth.stems):
+        masks = {v: cv2.imread(str(truth.path / "masks" / v / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0 for v in VIEWS}
+        per_view, found = [], []
+        if source == "detected":
+            res, _ = tips.detect_tips(masks, rig, truth.hand, truth.digit, mesh.length_mm)
+            reasons.append({v: res[v].reason for v in VIEWS})
+            for j, v in enumerate(VIEWS):
+                r = res[v]
+                found.append(r.ok)
+                if r.ok:
+                    tips_uv[i, j], axes_uv[i, j] = r.tip_uv, r.axis_uv
+                per_view.append(losses.prepare_view(
+                    r.refined, r.tip_uv if r.ok else None, r.theta_px if r.ok else 40.0,
+                    SETTINGS.silhouette.window, SETTINGS.loss, SETTINGS.silhouette.sigma, full_mask=r.mask))
+        else:
+            for j, v in enumerate(VIEWS):
+                m = truth.distal_mask[i, j]
+                found.append(bool(truth.present[i]))
+                tip = truth.tip_2d[i, j] if truth.present[i] else None
+                if tip is not None:
+                    c, a = tips.principal_axis(m)
+                    tips_uv[i, j], axes_uv[i, j] = tip, a if a @ (tip - c) >= 0 else -a
+                theta = tips.default_theta(rig[v], mesh.length_mm, tip_mm=truth.tip[i]) if tip is not None else 40.0
+                per_view.append(losses.prepare_view(m, tip, theta, SETTINGS.silhouette.window, SETTINGS.loss,
+                                                    SETTINGS.silhouette.sigma))
+        ok[i] = all(found)
+        views.append(fit.stack(per_view))
+    views = fit.stack(views)
+    init = fit.geometric_init(arrays, [rig[v] for v in VIEWS], rig.stacked(VIEWS), views, tips_uv, axes_uv, ok,
+                              DEFAULT_AXIS, SETTINGS)
+    return fit.FrameTargets(views, init, jnp.asarray(ok)), ok, reasons
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fit")
+    out = {}
+    # Right index: 1 frame without a finger, then 7; one of them loses its top mask.
+    ri = synth.make_session(root / "ri", "right", "index", "tap", 7, rgb=False, no_finger_frames=1)
+    empty = np.zeros((256, 256), np.uint8)
+    cv2.imwrite(str(ri.path / "masks" / "top" / f"{ri.stems[ONE_VIEW_FRAME]}.png"), empty)
+    lt = synth.make_session(root / "lt", "left", "thumb", "tap", 8, rgb=False)
+    for name, truth in (("right-index", ri), ("left-thumb", lt)):
+        rig = load_rig(truth.path / "rig.json")
+        mesh = builtin(truth.digit)
+        arrays = losses.MeshArrays.from_mesh(mesh)
+        cams = rig.stacked(VIEWS)
+        for source in ("detected", "truth"):
+            frames, ok, reasons = build_frames(truth, rig, mesh, arrays, source)
+            res = fit.fit_sequence(arrays, cams, frames, SETTINGS)
+            out[(name, source)] = dict(truth=truth, mesh=mesh, arrays=arrays, cams=cams, frames=frames, ok=ok,
+                                       reasons=reasons, out=jax.device_get(res))
+    # Warm vs cold starts on the truth targets of the right index.
+    r = out[("right-index", "truth")]
+    out["cold"] = jax.device_get(fit.fit_sequence(r["arrays"], r["cams"], r["frames"], COLD))
+    # Hopeless frames forced through the solver (valid=True): an empty view pair, and a
+    # frame with a mask in one view only.
+    d = out[("right-index", "detected")]
+    pick = jnp.array([0, ONE_VIEW_FRAME])
+    hopeless = jax.tree.map(lambda x: x[pick], d["frames"])
+    hopeless = fit.FrameTargets(hopeless.views, hopeless.init, jnp.ones(2, bool))
+    out["hopeless"] = jax.device_get(fit.fit_sequence(d["arrays"], d["cams"], hopeless, COLD))
+    return out
+
+
+@pytest.mark.parametrize("name", ["right-index", "left-thumb"])
+def test_recovers_poses_from_detected_tips(runs, name):
+    r = runs[(name, "detected")]
+    ok = r["ok"]
+    assert ok.sum() >= 6
+    e = tip_error_mm(r["out"].pose, r["truth"], r["mesh"])[ok]
+    rot = rotation_error_deg(r["out"].pose.rotation, r["truth"].rotation)[ok]
+    init_e = tip_error_mm(r["frames"].init, r["truth"], r["mesh"])[ok]
+    assert np.median(e) <= 0.5, (e.round(2), rot.round(1))
+    assert np.median(e) < np.median(init_e)  # the fit improves on the geometric start
+    assert np.median(rot) <= 8.0, rot.round(1)
+
+
+@pytest.mark.parametrize("name", ["right-index", "left-thumb"])
+def test_recovers_poses_from_truth_targets(runs, name):
+    """Sanity: with the exact distal masks and projected tips the fitter is near exact."""
+    r = runs[(name, "truth")]
+    ok = r["ok"]
+    e = tip_error_mm(r["out"].pose, r["truth"], r["mesh"])[ok]
+    rot = rotation_error_deg(r["out"].pose.rotation, r["truth"].rotation)[ok]
+    assert np.median(e) <= 0.3 and e.max() <= 1.0, e.round(3)
+    assert np.median(rot) <= 3.0, rot.round(2)
+
+
+def test_warm_start_reaches_the_cold_answer_in_fewer_steps(runs):
+    r = runs[("right-index", "truth")]
+    warm, cold, ok = r["out"], runs["cold"], r["ok"]
+    assert not np.asarray(cold.warm).any()  # chunk=1: every frame starts from its initialisation
+    assert np.asarray(warm.warm)[ok].sum() >= 3  # most frames start from the previous solution
+    assert np.asarray(warm.steps)[ok].sum() < np.asarray(cold.steps)[ok].sum()
+    tw = tip_error_mm(warm.pose, r["truth"], r["mesh"])[ok]
+    tc = tip_error_mm(cold.pose, r["truth"], r["mesh"])[ok]
+    assert abs(np.median(tw) - np.median(tc)) <= 0.1
+    rw, rc = np.asarray(warm.pose.rotation)[ok], np.asarray(cold.pose.rotation)[ok]
+    assert np.median(rotation_error_deg(rw, rc)) <= 2.0
+
+
+def test_nothing_is_nan(runs):
+    for key, r in runs.items():
+        if not isinstance(key, tuple):
+            continue
+        out, ok = r["out"], r["ok"]
+        for leaf in jax.tree.leaves(out):
+            assert np.all(np.isfinite(np.asarray(leaf, np.float64))), key  # valid or not
+        assert np.all(np.asarray(out.steps)[ok] > 0), key
+        assert np.all(np.asarray(out.result)[ok] >= 0), key
+
+
+def test_hopeless_frames_are_recorded_failures(runs):
+    r = runs[("right-index", "detected")]
+    reasons, ok, out = r["reasons"], r["ok"], r["out"]
+    assert reasons[0] == {"rear": "no finger", "top": "no finger"}
+    assert reasons[ONE_VIEW_FRAME]["rear"] == "" and reasons[ONE_VIEW_FRAME]["top"] == "no finger"
+    assert not ok[0] and not ok[ONE_VIEW_FRAME] and ok.sum() == len(ok) - 2
+    for i in (0, ONE_VIEW_FRAME):
+        assert int(out.result[i]) == -1 and fit.result_name(int(out.result[i])) == "not_fitted"
+        assert int(out.steps[i]) == 0
+    # Forced through the solver anyway: no exception, and each is a failure code or finite.
+    h = runs["hopeless"]
+    for i in range(2):
+        code = int(h.result[i])
+        finite = all(np.all(np.isfinite(np.asarray(x))) for x in (h.loss[i], h.pose.rotvec[i], h.pose.translation[i]))
+        assert code != 0 or finite
+        assert fit.result_name(code)
+
+
+def test_result_name():
+    assert fit.result_name(0) == "successful"
+    assert fit.result_name(-1) == "not_fitted"
+    names = {fit.result_name(c) for c in range(1, 10)}
+    assert any("max_steps" in n for n in names)
+    assert fit.result_name(12345) == "code_12345"
+
+
+def test_settings_reject_unknown_solver():
+    with pytest.raises(ValueError):
+        fit.FitSettings(solver="adam")
+    assert len(fit.FitSettings(beta_final=None).stages()) == 1
+    first, second = fit.FitSettings(beta_final=0.0).stages()
+    assert second[0].beta == 0.0 and first[0].beta == fit.FitSettings().loss.beta

@@ -1,0 +1,376 @@
+"""Labelling sessions end to end: session folders in, the dataset contract out.
+
+Ground truth comes from :mod:`autolabel.synth` sessions (masks drawn by OpenCV polygon
+fill, poses known). Raw frames are composed here by warping the synthetic views into a
+frame with OpenCV, independently of :mod:`autolabel.preprocess`. Fitting is slow on a
+small CPU, so sessions are a dozen frames in chunks of 4 and one labelled dataset is shared
+by the tests of this module.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import autolabel
+from autolabel import synth
+from autolabel.datasets import DatasetError, load, metadata, read_table
+from autolabel.fit import FitSettings
+from autolabel.label import LabelSettings, SessionError, label_sessions, open_session
+from autolabel.meshes import builtin
+from autolabel.preprocess import roi_is_mirrored, view_homography
+from autolabel.rasterizer import RigError
+from autolabel.segment import MaskError
+
+# Chunks of 4 frames; the fit's own chunk capped to the same length (a warm start never
+# crosses a dataset chunk, so the labels are the same and no padded frames are solved).
+SETTINGS = LabelSettings(chunk=4, fit=FitSettings(chunk=4))
+VIEWS = ("rear", "top")
+N_FRAMES, N_EMPTY = 10, 2
+
+
+def _rel_error_rows(d, truth):
+    """Indices into the truth of the dataset's rows (by frame stem)."""
+    order = {s: i for i, s in enumerate(truth.stems)}
+    return np.array([order[f] for f in d["frame"]])
+
+
+def _read_gray(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert img is not None, f"{path}: not a readable image"
+    return img
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    """A clean right-index tap session (10 finger + 2 empty frames), labelled once."""
+    root = tmp_path_factory.mktemp("label")
+    truth = synth.make_session(root / "tap", "right", "index", "tap", N_FRAMES, rgb=True,
+                               no_finger_frames=N_EMPTY)
+    out = root / "tap.parquet"
+    report = label_sessions([truth.path], out, SETTINGS, progress=False)
+    return truth, out, report
+
+
+def test_one_row_per_frame_in_time_order(labelled):
+    truth, out, report = labelled
+    d = load(out)
+    assert report.frames == len(truth.stems) == N_FRAMES + N_EMPTY
+    assert list(d["frame"]) == list(truth.stems)
+    assert list(d["index"]) == list(range(len(truth.stems)))
+    assert set(d["session"]) == {"tap"}
+    assert set(d["hand"]) == {"right"} and set(d["digit"]) == {"index"}
+    # One part file per finished chunk of 4.
+    assert len(list(out.glob("part-*.parquet"))) == 3
+    assert report.accepted == int(d["accepted"].sum())
+
+
+def test_no_finger_rows(labelled):
+    truth, out, _ = labelled
+    d = load(out)
+    empty = ~truth.present[_rel_error_rows(d, truth)]
+    assert empty.sum() == N_EMPTY
+    assert list(d["label"][empty]) == ["no_finger"] * N_EMPTY
+    assert not d["accepted"][empty].any()
+    assert list(d["reason"][empty]) == ["no finger"] * N_EMPTY
+    assert np.isnan(d["tip"][empty]).all() and np.isnan(d["rotation"][empty]).all()
+    assert list(d["mask_rear"][empty]) == [""] * N_EMPTY
+    # Every finger frame is labelled with the digit's class.
+    assert set(d["label"][~empty]) == {"index"}
+
+
+def test_accepted_tips_match_the_truth(labelled):
+    truth, out, _ = labelled
+    d = load(out)
+    idx = _rel_error_rows(d, truth)
+    acc = d["accepted"].astype(bool)
+    # A clean session: every finger frame passes the quality checks.
+    assert acc.sum() == N_FRAMES
+    assert truth.present[idx[acc]].all()
+    err = np.linalg.norm(d["tip"][acc] - truth.tip[idx[acc]], axis=1)
+    assert np.median(err) < 1.0, err
+    assert err.max() < 2.5, err
+    # Rotations are proper and close to the truth.
+    R = d["rotation"][acc].astype(np.float64)
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-4)
+    assert np.allclose(np.linalg.det(R), 1.0, atol=1e-4)
+    cos = (np.trace(np.swapaxes(R, 1, 2) @ truth.rotation[idx[acc]], axis1=1, axis2=2) - 1) / 2
+    assert np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))) < 10.0
+    # tip = R · mesh tip + translation, the contract's pose convention.
+    mesh_tip = np.asarray(builtin("index").tip, np.float64)
+    assert np.allclose(R @ mesh_tip + d["translation"][acc], d["tip"][acc], atol=1e-3)
+    # The 2D tips found on the masks are near the projected truth; fits overlap the masks.
+    for j, v in enumerate(VIEWS):
+        e2d = np.linalg.norm(d[f"tip_2d_{v}"][acc] - truth.tip_2d[idx[acc], j], axis=1)
+        assert np.median(e2d) < 2.0, (v, e2d)
+        assert (d[f"iou_{v}"][acc] >= SETTINGS.quality.min_iou).all()
+    assert (d["reason"][acc] == "").all()
+    assert (d["steps"][acc] > 0).all() and np.isfinite(d["loss"][acc]).all()
+
+
+def test_columns_and_types_follow_the_contract(labelled):
+    _, out, _ = labelled
+    table = pq.read_table(out)  # plain pyarrow on the dataset directory
+    assert table.num_rows == N_FRAMES + N_EMPTY
+    schema = table.schema
+    strings = ("session", "frame", "hand", "digit", "reason")
+    for name in strings:
+        assert schema.field(name).type == pa.string(), name
+    assert schema.field("index").type == pa.int64()
+    for name, n in (("rotation", 9), ("translation", 3), ("tip", 3), ("tip_2d_rear", 2), ("tip_2d_top", 2)):
+        t = schema.field(name).type
+        assert pa.types.is_fixed_size_list(t) and t.list_size == n and t.value_type == pa.float32(), (name, t)
+    for name in ("iou_rear", "iou_top", "loss"):
+        assert pa.types.is_floating(schema.field(name).type), name
+    assert pa.types.is_integer(schema.field("steps").type)
+    assert schema.field("accepted").type == pa.bool_()
+    # The package's own reader agrees with plain pyarrow.
+    ours = read_table(out)
+    assert ours.num_rows == table.num_rows
+    assert sorted(ours.column("frame").to_pylist()) == sorted(table.column("frame").to_pylist())
+
+
+def test_refined_masks_written_for_fitted_rows(labelled):
+    truth, out, _ = labelled
+    d = load(out)
+    idx = _rel_error_rows(d, truth)
+    fitted = truth.present[idx]
+    for i in np.flatnonzero(fitted):
+        for j, v in enumerate(VIEWS):
+            rel = str(d[f"mask_{v}"][i])
+            assert rel and not Path(rel).is_absolute()
+            m = _read_gray(out / rel)
+            assert m.shape == (256, 256) and set(np.unique(m)) <= {0, 255}
+            refined = m > 0
+            full = _read_gray(truth.path / "masks" / v / f"{truth.stems[idx[i]]}.png") > 0
+            distal = truth.distal_mask[idx[i], j]
+            # Cut from the input mask around the tip: a part of it, and mostly the distal phalanx.
+            assert refined.sum() > 100
+            assert not (refined & ~full).any()
+            assert refined.sum() < full.sum()
+            inter = (refined & distal).sum()
+            assert inter / refined.sum() > 0.8 and inter / distal.sum() > 0.6, (v, i)
+
+
+def test_metadata_holds_rig_mesh_settings_version(labelled):
+    truth, out, _ = labelled
+    rig_json = json.loads((truth.path / "rig.json").read_text())
+    part = sorted(out.glob("part-*.parquet"))[0]
+    raw = pq.read_schema(part).metadata  # each file's own key-value metadata
+    footer = {k.decode()[len("autolabel."):]: v.decode() for k, v in raw.items() if k.startswith(b"autolabel.")}
+    footer = {k: json.loads(v) if v[:1] in "{[" else v for k, v in footer.items()}
+    dataset_wide = metadata(out)
+    # Part files and the dataset-wide entry hold the rigs by session name alike.
+    for meta, rig in ((footer, footer["rig"]["tap"]), (dataset_wide, dataset_wide["rig"]["tap"])):
+        assert {"rig", "mesh", "settings", "version"} <= set(meta)
+        assert meta["version"] == autolabel.__version__
+        for v in VIEWS:
+            assert np.allclose(rig["views"][v]["K"], rig_json["views"][v]["K"])
+            assert np.allclose(rig["views"][v]["R"], rig_json["views"][v]["R"])
+            assert list(rig["views"][v]["image_size"]) == [256, 256]
+        assert meta["mesh"]["index"]["tip_index"] == builtin("index").tip_index
+        assert meta["settings"]["chunk"] == 4
+        assert meta["settings"]["quality"]["min_iou"] == SETTINGS.quality.min_iou
+
+
+def test_existing_output_needs_resume(labelled):
+    truth, out, _ = labelled
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    with pytest.raises(DatasetError) as e:
+        label_sessions([truth.path], out, SETTINGS, progress=False)
+    assert str(out) in str(e.value)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_resume_of_a_finished_dataset_computes_nothing(labelled):
+    truth, out, _ = labelled
+    before = load(out)
+    rep = label_sessions([truth.path], out, SETTINGS, resume=True, progress=False)
+    assert rep.skipped_chunks == 3 and rep.frames == 0
+    after = load(out)
+    assert list(after["frame"]) == list(before["frame"])
+    np.testing.assert_array_equal(after["tip"], before["tip"])
+
+
+# ----------------------------------------------------------------------------- raw frames
+
+FRAME_W, FRAME_H = 400, 640
+#: Quads in the raw frame: the rear view in the top half, the top view (mirrored) below.
+ROI_REAR = [[30.0, 20.0], [370.0, 35.0], [360.0, 300.0], [40.0, 310.0]]
+_TL, _TR, _BR, _BL = [50.0, 340.0], [350.0, 330.0], [380.0, 620.0], [20.0, 610.0]
+ROI_TOP = [_TR, _TL, _BL, _BR]  # corners listed right to left: a mirror image
+
+
+def _compose_frame(views: dict[str, np.ndarray], rois: dict[str, list]) -> np.ndarray:
+    frame = np.zeros((FRAME_H, FRAME_W, 3), np.uint8)
+    for v, img in views.items():
+        h, w = img.shape[:2]
+        Hinv = np.linalg.inv(view_homography(rois[v], (w, h)))
+        warped = cv2.warpPerspective(img, Hinv, (FRAME_W, FRAME_H), flags=cv2.INTER_LINEAR)
+        cover = cv2.warpPerspective(np.full((h, w), 255, np.uint8), Hinv, (FRAME_W, FRAME_H)) > 127
+        frame[cover] = warped[cover]
+    return frame
+
+
+def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
+    truth = synth.make_session(tmp_path / "raw", "right", "index", "tap", 4, rgb=True, no_finger_frames=0)
+    s = truth.path
+    rois = {"rear": ROI_REAR, "top": ROI_TOP}
+    assert roi_is_mirrored(np.array(ROI_TOP)) and not roi_is_mirrored(np.array(ROI_REAR))
+    rig = json.loads((s / "rig.json").read_text())
+    for v in VIEWS:
+        rig["views"][v]["roi"] = rois[v]
+    (s / "rig.json").write_text(json.dumps(rig))
+    originals = {}
+    (s / "frames").mkdir()
+    for stem in truth.stems:
+        views = {v: cv2.cvtColor(cv2.imread(str(s / "views" / v / f"{stem}.png")), cv2.COLOR_BGR2RGB) for v in VIEWS}
+        originals[stem] = views
+        assert cv2.imwrite(str(s / "frames" / f"{stem}.png"), cv2.cvtColor(_compose_frame(views, rois), cv2.COLOR_RGB2BGR))
+    shutil.rmtree(s / "views")
+
+    out = tmp_path / "raw.parquet"
+    rep = label_sessions([s], out, SETTINGS, progress=False)
+
+    for v in VIEWS:
+        assert sorted(p.stem for p in (s / "views" / v).glob("*.png")) == list(truth.stems)
+    # The views come back as they were (resampled twice), the mirrored one un-mirrored.
+    inner = np.s_[4:-4, 4:-4]
+    for stem in truth.stems:
+        for v in VIEWS:
+            got = cv2.cvtColor(cv2.imread(str(s / "views" / v / f"{stem}.png")), cv2.COLOR_BGR2RGB).astype(float)
+            want = originals[stem][v].astype(float)
+            err = np.abs(got - want)[inner].mean()
+            flipped = np.abs(got - want[:, ::-1])[inner].mean()
+            assert err < 4.0 and flipped > 3 * err, (stem, v, err, flipped)
+    d = load(out)
+    assert rep.frames == 4 and list(d["frame"]) == list(truth.stems)
+    assert d["accepted"].all()
+    idx = _rel_error_rows(d, truth)
+    assert np.median(np.linalg.norm(d["tip"] - truth.tip[idx], axis=1)) < 1.0
+
+
+# ----------------------------------------------------------------------------- built-in segmenter
+
+
+def test_session_without_masks_uses_the_builtin_segmenter(tmp_path):
+    n_empty, n = 3, 5
+    truth = synth.make_session(tmp_path / "seg", "right", "index", "tap", n, rgb=True, no_finger_frames=n_empty)
+    shutil.rmtree(truth.path / "masks")
+    session = open_session(truth.path)
+    assert not session.has_masks
+    assert session.no_finger_frames == truth.stems[:n_empty]
+    out = tmp_path / "seg.parquet"
+    label_sessions([truth.path], out, SETTINGS, progress=False)
+    d = load(out)
+    assert list(d["frame"]) == list(truth.stems)
+    idx = _rel_error_rows(d, truth)
+    present = truth.present[idx]
+    assert list(d["label"][~present]) == ["no_finger"] * n_empty
+    acc = d["accepted"].astype(bool)
+    assert not acc[~present].any()
+    assert acc[present].sum() >= n - 1, list(d["reason"])
+    err = np.linalg.norm(d["tip"][acc] - truth.tip[idx[acc]], axis=1)
+    assert np.median(err) < 1.0, err
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture
+def small(tmp_path):
+    """A 4-frame synthetic session with views and masks (nothing fitted)."""
+    return synth.make_session(tmp_path / "small", "right", "index", "tap", 4, rgb=True, no_finger_frames=0).path
+
+
+def _label(session, tmp_path):
+    return label_sessions([session], tmp_path / "out.parquet", SETTINGS, progress=False)
+
+
+def test_missing_rig_json(small, tmp_path):
+    (small / "rig.json").unlink()
+    with pytest.raises(RigError) as e:
+        _label(small, tmp_path)
+    assert str(small / "rig.json") in str(e.value)
+    assert not (tmp_path / "out.parquet").exists()
+
+
+def test_malformed_rig_json(small, tmp_path):
+    (small / "rig.json").write_text('{"schema": "autolabel.rig/1", "views": {')
+    with pytest.raises(RigError) as e:
+        _label(small, tmp_path)
+    assert str(small / "rig.json") in str(e.value) and "JSON" in str(e.value)
+
+
+def test_rig_json_missing_a_view(small, tmp_path):
+    rig = json.loads((small / "rig.json").read_text())
+    del rig["views"]["top"]
+    (small / "rig.json").write_text(json.dumps(rig))
+    with pytest.raises(RigError) as e:
+        _label(small, tmp_path)
+    assert str(small / "rig.json") in str(e.value) and "top" in str(e.value)
+
+
+def test_view_stems_must_match(small, tmp_path):
+    (small / "views" / "top" / "000002.png").unlink()
+    with pytest.raises(SessionError) as e:
+        _label(small, tmp_path)
+    msg = str(e.value)
+    assert str(small / "views") in msg and "000002" in msg
+
+
+def test_empty_session(tmp_path, small):
+    empty = tmp_path / "empty"
+    for v in VIEWS:
+        (empty / "views" / v).mkdir(parents=True)
+    shutil.copy(small / "rig.json", empty / "rig.json")
+    (empty / "session.json").write_text(json.dumps({"hand": "right", "digit": "index"}))
+    with pytest.raises(SessionError) as e:
+        _label(empty, tmp_path)
+    assert str(empty / "views") in str(e.value) and "no frames" in str(e.value)
+
+
+def test_unknown_hand_names_the_session(small, tmp_path):
+    (small / "session.json").write_text(json.dumps({"digit": "index"}))
+    with pytest.raises(SessionError) as e:
+        _label(small, tmp_path)
+    assert str(small) in str(e.value) and "hand" in str(e.value)
+    # An explicit hand fixes it without touching session.json (nothing else is wrong).
+    assert open_session(small, hand="right").hand == "right"
+
+
+def test_unreadable_mask(small, tmp_path):
+    bad = small / "masks" / "rear" / "000001.png"
+    bad.write_bytes(b"\x89PNG not really an image")
+    with pytest.raises(MaskError) as e:
+        _label(small, tmp_path)
+    assert str(bad) in str(e.value)
+
+
+def test_unreadable_view_without_masks(small, tmp_path):
+    """The built-in segmenter reads the views: a corrupt one is an error naming it."""
+    shutil.rmtree(small / "masks")
+    bad = small / "views" / "top" / "000002.png"
+    bad.write_bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
+    with pytest.raises(ValueError) as e:
+        _label(small, tmp_path)
+    assert str(bad) in str(e.value) and "readable" in str(e.value)
+
+
+def test_mask_of_the_wrong_size(small, tmp_path):
+    bad = small / "masks" / "top" / "000003.png"
+    assert cv2.imwrite(str(bad), np.full((100, 200), 255, np.uint8))
+    with pytest.raises(MaskError) as e:
+        _label(small, tmp_path)
+    msg = str(e.value)
+    assert str(bad) in msg and "200×100" in msg and "256×256" in msg
