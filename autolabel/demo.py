@@ -26,6 +26,7 @@ class DemoReport:
     accepted: int
     tip_error_mm: np.ndarray  # accepted frames
     rotation_error_deg: np.ndarray
+    axis_error_deg: np.ndarray
     seconds: float
 
     def summary(self) -> str:
@@ -40,7 +41,10 @@ class DemoReport:
         if len(e):
             lines += [
                 f"tip error vs ground truth (accepted): median {np.median(e):.2f} mm, p95 {np.percentile(e, 95):.2f} mm, max {e.max():.2f} mm",
-                f"rotation error (accepted): median {np.median(r):.2f}°, p95 {np.percentile(r, 95):.2f}°",
+                f"axis error (accepted): median {np.median(self.axis_error_deg):.2f}°, "
+                f"p95 {np.percentile(self.axis_error_deg, 95):.2f}° (the phalanx direction)",
+                f"rotation error (accepted): median {np.median(r):.2f}°, p95 {np.percentile(r, 95):.2f}° "
+                "(includes roll about the axis, which silhouettes barely show)",
             ]
         lines.append(f"time      {self.seconds:.1f} s")
         return "\n".join(l for l in lines if l)
@@ -84,6 +88,8 @@ def run_demo(
     acc = d["accepted"].astype(bool)
     tip_err = np.linalg.norm(d["tip"][acc] - truth.tip[idx[acc]], axis=1)
     rot_err = rotation_error_deg(d["rotation"][acc].astype(np.float64), truth.rotation[idx[acc]])
+    cos = np.sum(d["rotation"][acc][:, :, 0] * truth.rotation[idx[acc]][:, :, 0], axis=1)
+    axis_err = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     overlay = report = None
     try:
         from .inspect import inspect_dataset
@@ -95,4 +101,4 @@ def run_demo(
             shutil.copyfile(sheets[0], overlay)
     except ImportError:
         pass
-    return DemoReport(truth.path, dataset, overlay, report, rep.frames, rep.accepted, tip_err, rot_err, time.perf_counter() - t0)
+    return DemoReport(truth.path, dataset, overlay, report, rep.frames, rep.accepted, tip_err, rot_err, axis_err, time.perf_counter() - t0)
