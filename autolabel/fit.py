@@ -49,7 +49,11 @@ class FitSettings:
             at its minimum after ~5 accepted steps and then only refuses steps, so that the
             Cauchy tolerances may never be met; the limit, not the tolerance, then ends the
             stage, with the best iterate (result ``max_steps_reached``, not a failure).
-        rtol, atol: optimistix tolerances (float32 needs ~1e-4).
+        rtol, atol: optimistix's Cauchy tolerances on the step (rad, mm) and on the change
+            of the residuals (max norm). 3e-2 stops a stage once a step moves the pose by
+            less than ~2° and 0.03 mm: on synthetic sessions that gave the tip errors of 1e-3
+            (within 0.01 mm median) in half the steps (12 against 24 per frame); a flat
+            roll direction otherwise keeps creeping by ~0.3° a step until ``max_steps``.
         loss: the loss weights of the first stage.
         beta_final: the tip weight of the second stage (``None``: a single stage).
         silhouette: rasterizer settings (σ is also the matched targets' σ).
@@ -74,8 +78,8 @@ class FitSettings:
 
     solver: str = "lm"
     max_steps: int = 15
-    rtol: float = 1e-3
-    atol: float = 1e-3
+    rtol: float = 3e-2
+    atol: float = 3e-2
     loss: LossSettings = LossSettings()
     beta_final: float | None = 0.3
     silhouette: SilhouetteSettings = SilhouetteSettings()
@@ -133,6 +137,30 @@ def _solver(settings: FitSettings):
     return optx.GradientDescent(settings.learning_rate, settings.rtol, settings.atol)
 
 
+def _dense_jacobian(fn):
+    """``fn(delta, args)`` whose linearisation holds its ``(R, 6)`` Jacobian as a matrix.
+
+    optimistix linearises the residuals once per step and then applies the linear map
+    several times (Levenberg–Marquardt: the damped normal equations, the trust region's
+    predicted reduction). Left to ``jax.linearize``, each application re-runs the
+    rasterizer's tangent contraction; computing the 6 columns once (``jacfwd``) and storing
+    them makes every later application a small matmul. Measured: LM 1.5× faster per step,
+    same iterates. Differentiates in ``delta`` only (``args`` are treated as constants).
+    """
+
+    @jax.custom_jvp
+    def wrapped(delta, args):
+        return fn(delta, args)
+
+    @wrapped.defjvp
+    def _(primals, tangents):
+        delta, args = primals
+        jac, r = jax.jacfwd(lambda d: (lambda out: (out, out))(fn(d, args)), has_aux=True)(delta)
+        return r, jac @ tangents[0]
+
+    return wrapped
+
+
 def _pivot_pose(start: Pose, delta, mesh: MeshArrays) -> Pose:
     return start.retract(delta, pivot=mesh.tip)
 
@@ -167,7 +195,7 @@ def solve_frame(
         kwargs = dict(args=(pose, offset if pose is not start else jnp.zeros(6, jnp.float32)),
                       max_steps=settings.max_steps, throw=False)
         if settings.solver in ("lm", "gn"):
-            sol = optx.least_squares(fn, solver, y0, options={"jac": "fwd"}, **kwargs)
+            sol = optx.least_squares(_dense_jacobian(fn), solver, y0, options={"jac": "fwd"}, **kwargs)
         else:
             sol = optx.minimise(fn, solver, y0, **kwargs)
         # A stage that ran out of steps still improved the pose: keep its last iterate.

@@ -8,8 +8,11 @@ The orchestration of DESIGN.md's data flow, one session chunk at a time::
 
 Every frame gets a row. Frames that cannot or should not be fitted (no finger, a finger in
 one view only, a tip not found) are rows with ``accepted = False`` and a ``reason``; fits
-are judged by :class:`QualitySettings`. Chunks are written as they finish, so an
-interrupted run keeps every finished chunk and ``resume=True`` skips them.
+are judged by :class:`QualitySettings` on their own fit; the accepted ones of a chunk are
+then smoothed in time (:mod:`autolabel.smooth`, whose strength is chosen per chunk from
+the fits' scatter, so clean sessions stay nearly as fitted); ``tip_fit`` keeps each frame's
+own fit. Chunks are written as they finish, so an interrupted run keeps every finished
+chunk and ``resume=True`` skips them.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from .meshes import Mesh, builtin
 from .preprocess import preprocess_session
 from .rasterizer import Pose, Rig, RigError, load_rig, project
 from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
+from .smooth import SmoothSettings, smooth_poses, trend_residuals
 from .tips import TipSettings, detect_tips
 
 VIEWS = ("rear", "top")
@@ -49,9 +53,11 @@ class SessionError(ValueError):
 class QualitySettings:
     """Thresholds that accept or reject a fit.
 
-    Defaults from ``benchmarks/bench_flags.py`` (six noisy synthetic sessions, 120 fits, 7 of
-    them > 5 mm off): they reject 71 % of the bad fits and 12 % of the good ones. No point
-    of the grid met both ≥ 90 % and ≤ 5 %: IoU with a noisy mask separates poorly.
+    Defaults from ``benchmarks/bench_flags.py`` (eight noisy synthetic sessions, four with
+    harsher noise, 192 fits, 22 of them > 5 mm off): they reject 59 % of the bad fits and
+    12 % of the good ones. No point of the grid met both ≥ 90 % and ≤ 5 %: the bad fits are
+    the tail of a harsh session's continuous scatter (fits 4–8 mm off whose silhouettes
+    match their corrupted masks), not outliers that a figure can single out.
 
     Attributes:
         min_iou: the fitted silhouette's IoU with the refined mask, in each view.
@@ -59,11 +65,19 @@ class QualitySettings:
         max_jump_mm: a fitted tip farther than this from its fitted neighbours on both
             sides (per frame at 30 fps, scaled by the session's fps) is an implausible jump;
             a spike, not a fast motion, since a real motion stays near one neighbour.
+        max_trend_mm: a fitted tip farther than this from the quadratic trend of its fitted
+            neighbours within ``trend_half_window`` frames (leave-one-out, within the chunk;
+            :func:`autolabel.smooth.trend_residuals`). The errors of noisy-mask fits scatter
+            from frame to frame, so this is the figure that follows a frame's own error most
+            closely (AUC 0.87 against IoU's 0.74 on ``bench_flags``' sessions).
+        trend_half_window: neighbours each side for ``max_trend_mm``.
     """
 
     min_iou: float = 0.6
-    max_tip_error_px: float = 6.0
+    max_tip_error_px: float = 8.0
     max_jump_mm: float = 8.0
+    max_trend_mm: float = 6.0
+    trend_half_window: int = 5
 
 
 @dataclass(frozen=True)
@@ -73,6 +87,7 @@ class LabelSettings:
     fit: FitSettings = FitSettings()
     tips: TipSettings = TipSettings()
     quality: QualitySettings = QualitySettings()
+    smooth: SmoothSettings = SmoothSettings()
     min_mask_area_px: int = 150
     theta_factor: float = 1.1
     chunk: int = 32
@@ -255,8 +270,15 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray, previous: np.ndarray |
     return out
 
 
-def quality_reasons(result: str, finite: bool, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0) -> list[str]:
-    """Why a fit should not be used (empty: accepted), view order (rear, top)."""
+def quality_reasons(
+    result: str, finite: bool, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
+    trend_mm: float = float("nan"),
+) -> list[str]:
+    """Why a fit should not be used (empty: accepted), view order (rear, top).
+
+    ``jump_mm`` is :func:`neighbour_jumps`' figure, ``trend_mm``
+    :func:`autolabel.smooth.trend_residuals`' (at ``q.trend_half_window``).
+    """
     reasons = []
     if result not in ("successful", "max_steps_reached", "nonlinear_max_steps_reached"):
         reasons.append(f"solver: {result}")
@@ -270,6 +292,8 @@ def quality_reasons(result: str, finite: bool, ious, tip_errors_px, jump_mm: flo
     max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
     if jump_mm > max_jump:
         reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
+    if trend_mm > q.max_trend_mm:  # NaN (too few neighbours) passes
+        reasons.append(f"off trend {trend_mm:.1f} mm > {q.max_trend_mm}")
     return reasons
 
 
@@ -322,8 +346,8 @@ def label_chunk(
     out = fit_sequence(mesh_arrays, cams, frames, fs)
     A, tip_proj = render_windows(out.pose, mesh_arrays, cams, views, fs.silhouette)
     A, tip_proj = np.asarray(A), np.asarray(tip_proj)
-    R = np.asarray(out.pose.rotation)
-    t = np.asarray(out.pose.translation)
+    R = np.asarray(out.pose.rotation, np.float64)
+    t = np.asarray(out.pose.translation, np.float64)
     tip3d = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + t
     loss = np.asarray(out.loss)
     steps = np.asarray(out.steps)
@@ -332,6 +356,20 @@ def label_chunk(
     q = settings.quality
     fitted = np.array([not p.reason and bool(np.all(np.isfinite(tip3d[i]))) for i, p in enumerate(preps)])
     jumps = neighbour_jumps(tip3d, fitted, previous_tip)
+    trends = trend_residuals(tip3d, fitted, q.trend_half_window)
+    reasons_all = {}
+    for i, p in enumerate(preps):
+        if p.reason:
+            continue
+        ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
+        tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
+        finite = bool(np.all(np.isfinite(tip3d[i])) and np.isfinite(loss[i]))
+        reasons_all[i] = (ious, tip_err, quality_reasons(result_name(result[i]), finite, ious, tip_err, jumps[i], q, session.fps,
+                                                          trends[i]))
+    # Flags judge each frame's own fit; the accepted ones are then smoothed in time.
+    accepted_mask = np.array([i in reasons_all and not reasons_all[i][2] for i in range(len(preps))])
+    R_out, tip_out, _ = smooth_poses(R, tip3d, accepted_mask, settings.smooth)
+    t_out = tip_out - np.einsum("nij,j->ni", R_out, np.asarray(mesh.tip, np.float64))
     rows = []
     for i, p in enumerate(preps):
         base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
@@ -339,13 +377,11 @@ def label_chunk(
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_nan2(p.tips[0]), tip_2d_top=_nan2(p.tips[1])))
             continue
-        ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
-        tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
-        finite = bool(np.all(np.isfinite(tip3d[i])) and np.isfinite(loss[i]))
-        reasons = quality_reasons(result_name(result[i]), finite, ious, tip_err, jumps[i], q, session.fps)
+        ious, tip_err, reasons = reasons_all[i]
         accepted = not reasons
         rows.append(make_row(
-            **base, rotation=R[i].reshape(9), translation=t[i], tip=tip3d[i], tip_2d_rear=p.tips[0],
+            **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=tip_out[i], tip_fit=tip3d[i],
+            tip_2d_rear=p.tips[0],
             tip_2d_top=p.tips[1], iou_rear=ious[0], iou_top=ious[1], loss=float(loss[i]), steps=int(steps[i]),
             tip_error_2d_rear=float(tip_err[0]), tip_error_2d_top=float(tip_err[1]), accepted=accepted,
             reason="; ".join(reasons), result=result_name(result[i]),

@@ -31,11 +31,20 @@ The paper's heuristic, per view, and what we add to it:
    with the depth from the two views' tips triangulated (:func:`detect_tips`) or, from one
    view, a typical one.
 
-The tip found is a point of the *contour*. The mesh's tip vertex (DESIGN.md: the point of the
-distal phalanx farthest along its axis) projects onto the contour only when the phalanx is
-seen side-on; when its axis points toward the camera the vertex projects inside the
-silhouette, by up to r·(1 − sin α)·f/Z for a tip of radius r whose axis makes an angle α with
-the line of sight (5–7 px for the synthetic right thumb in the rear view).
+7. **Vertex** (ours, two views; :func:`correct_vertices`, ``TipSettings.vertex_min_px``). Steps
+   1–6 find a point of the *contour*. The mesh's tip vertex (DESIGN.md: the point of the distal
+   phalanx farthest along its axis) projects onto the contour only when the phalanx is seen
+   side-on; when its axis points toward the camera the vertex projects inside the silhouette,
+   by about r·(1 − sin α)·f/Z for a tip cap of radius r whose axis makes an angle α with the
+   line of sight (5–7 px for the synthetic right thumb in the rear view, which reaches toward
+   that camera; ≤ 2 px elsewhere). :func:`detect_tips` therefore takes the phalanx's 3D axis
+   from the two views' image directions, moves the tips of the views where the vertex is
+   predicted ≥ ``vertex_min_px`` inside by that offset, triangulates again and uses the
+   projection of that point (on both views' rays) as those views' tip, cutting again around
+   it with a radius that reaches the projected DIP end (smaller than θ when foreshortened).
+   In the rear view the middle phalanx projects right behind the distal one, so the disc's
+   principal axis is pulled toward it; the direction there is read from chord midpoints near
+   the tip instead (:func:`chord_axis`, ``TipSettings.chord_axis_views``).
 
 Coordinates follow DESIGN.md: ``(u, v) = (column, row)`` in pixels, pixel centres at integers,
 so the mask pixel ``[v, u]`` covers ``[u − ½, u + ½] × [v − ½, v + ½]`` and a contour point lies
@@ -46,7 +55,7 @@ a ``reason``.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -151,6 +160,25 @@ class TipSettings:
             0 is the paper's heuristic alone.
         border_px: candidates within this distance of the image border are passed over while
             others remain.
+        vertex_min_px: the two-view vertex correction (module docstring, step 7) moves a view's
+            tip only where the phalanx's tip vertex is predicted to lie at least this far
+            inside the silhouette; None turns the correction off. 4 px, measured through the
+            fit (``benchmarks/bench_fit.py``, seed 0): it took the right thumb from 2.55 to
+            1.56 mm median; at 1.5 px it also corrected the index fingers' rear views, whose
+            fits got worse (right index 0.22 → 0.49 mm), mostly by the smaller cut radius.
+        tip_radius_factor: radius of the sphere that models the tip cap, over the phalanx
+            length (the built-in meshes: a 9 × 8.5 × 6–7.6 mm cap on a 23.5 mm thumb,
+            7.5 × 7.2 × 5–6.4 mm on a 19.5 mm index; 0.34 fitted the synthetic views).
+        rim_radius_factor: radius of the phalanx's DIP end over its length (the built-in
+            meshes: half widths 9.5 and 8 mm), for the cut radius of a corrected view.
+        chord_axis_views: views whose phalanx direction, for the 3D axis of the correction, is
+            measured from chord midpoints near the tip (:func:`chord_axis`) rather than from
+            the cut part's principal axis: in the rear view a finger reaching toward the
+            camera puts its middle phalanx right behind the distal one, inside the disc.
+        min_plane_angle_deg: the 3D axis is the intersection of the two views' planes through
+            the tip and its image direction; planes closer than this angle give no correction.
+        rim_margin: a corrected view's cut radius is this times the farthest projected point
+            of the DIP end's rim from its tip (:func:`rim_theta`).
     """
 
     directions: Any = DEFAULT_DIRECTIONS
@@ -163,6 +191,12 @@ class TipSettings:
     sample_step_px: float = 0.25
     local_refits: int = 8
     border_px: float = 1.0
+    vertex_min_px: float | None = 4.0
+    tip_radius_factor: float = 0.34
+    rim_radius_factor: float = 0.41
+    chord_axis_views: tuple[str, ...] = ("rear",)
+    min_plane_angle_deg: float = 15.0
+    rim_margin: float = 1.05
 
     def __post_init__(self):
         dirs = _pairs(self.directions, "directions")
@@ -182,6 +216,12 @@ class TipSettings:
             raise ValueError(f"sample_step_px must be positive, got {self.sample_step_px}")
         if not self.theta_fallback_px > 0:
             raise ValueError(f"theta_fallback_px must be positive, got {self.theta_fallback_px}")
+        if self.vertex_min_px is not None and not self.vertex_min_px >= 0:
+            raise ValueError(f"vertex_min_px must be >= 0 or None, got {self.vertex_min_px}")
+        if not (self.tip_radius_factor > 0 and self.rim_radius_factor > 0):
+            raise ValueError("tip_radius_factor and rim_radius_factor must be positive")
+        views = (self.chord_axis_views,) if isinstance(self.chord_axis_views, str) else self.chord_axis_views
+        object.__setattr__(self, "chord_axis_views", tuple(views))
 
     def direction(self, view: str, hand: str, digit: str):
         """The tip direction for ``(view, hand, digit)``, or None if the rule has no entry."""
@@ -207,7 +247,8 @@ class TipResult:
     """What :func:`detect_tip` found on one mask.
 
     Attributes:
-        tip_uv: ``(2,)`` float64 fingertip ``(u, v)`` on the contour (px), or None on failure.
+        tip_uv: ``(2,)`` float64 fingertip ``(u, v)`` on the contour (px), or None on failure;
+            inside the contour where :func:`correct_vertices` moved it onto the projected vertex.
         refined: ``(H, W)`` bool, the distal phalanx: the cleaned mask cut by the disc of
             radius ``theta_px`` around the tip; all False on failure.
         theta_px: the cut radius used (px); NaN when no cut was made.
@@ -330,6 +371,59 @@ def principal_axis(mask: np.ndarray, direction=None) -> tuple[np.ndarray, np.nda
     if direction is not None and d @ direction_vector(direction) < 0:
         d = -d
     return c, d / np.linalg.norm(d)
+
+
+def _chord_midpoints(mask: np.ndarray, tip_uv, axis_uv, s: np.ndarray, half_px: float, step_px: float = 0.5):
+    """Midpoints ``(k, 2)``, widths ``(k,)`` and stations ``(k,)`` of the mask's chords across
+    ``axis_uv`` at distances ``s`` behind the tip (chords whose axis point is outside are skipped)."""
+    t, a = np.asarray(tip_uv, float), np.asarray(axis_uv, float)
+    n = np.array([-a[1], a[0]])
+    q = np.arange(-half_px, half_px + step_px / 2, step_px)
+    k0 = int(np.argmin(np.abs(q)))
+    mids, widths, kept = [], [], []
+    for si in s:
+        c = t - si * a
+        inside = _inside(mask, c + q[:, None] * n)
+        if not inside[k0]:
+            continue
+        out_lo = np.nonzero(~inside[:k0])[0]
+        out_hi = np.nonzero(~inside[k0:])[0]
+        lo = q[out_lo[-1] + 1] if len(out_lo) else q[0]
+        hi = q[k0 + out_hi[0] - 1] if len(out_hi) else q[-1]
+        mids.append(c + 0.5 * (lo + hi) * n)
+        widths.append(hi - lo)
+        kept.append(si)
+    return np.reshape(mids, (-1, 2)), np.asarray(widths), np.asarray(kept)
+
+
+def chord_axis(
+    mask: np.ndarray, tip_uv, axis_uv, theta_px: float, span=(0.2, 0.6), widen: float = 1.12, iters: int = 3,
+) -> np.ndarray:
+    """Image direction of the phalanx from the midpoints of chords across it near the tip.
+
+    Chords are taken across the current direction every pixel from ``span[0]·θ`` to
+    ``span[1]·θ`` behind the tip, and stop where the mask widens by more than ``widen`` times
+    its width over the first third of them (another segment beside the phalanx); the line
+    through their midpoints is the new direction, ``iters`` times. Unlike the principal axis
+    of the disc cut, it is not pulled toward a middle phalanx that projects behind the distal
+    one. Returns a ``(2,)`` unit vector signed like ``axis_uv`` (``axis_uv`` itself when fewer
+    than 4 chords are found).
+    """
+    a = np.asarray(axis_uv, float)
+    if not (np.all(np.isfinite(a)) and np.isfinite(theta_px) and theta_px > 0):
+        return a
+    for _ in range(iters):
+        mids, widths, _ = _chord_midpoints(
+            mask, tip_uv, a, np.arange(span[0] * theta_px, span[1] * theta_px, 1.0), theta_px)
+        if len(mids) < 4:
+            return a
+        ref = np.median(widths[: max(3, len(widths) // 3)])
+        wide = np.nonzero(widths > widen * ref)[0]
+        k = max(int(wide[0]), 4) if len(wide) else len(mids)
+        pts = mids[:k] - mids[:k].mean(0)
+        d = np.linalg.svd(pts, full_matrices=False)[2][0]
+        a = d if d @ a >= 0 else -d
+    return a
 
 
 @dataclass(frozen=True)
@@ -570,6 +664,84 @@ def triangulate(cameras: Mapping, tips_uv: Mapping) -> tuple[np.ndarray | None, 
     return X, rms
 
 
+def _centre(camera) -> np.ndarray:
+    _, _, R, t = _camera_arrays(camera)
+    return -R.T @ t
+
+
+def _project(camera, points_mm) -> np.ndarray:
+    """Pixels ``(n, 2)`` of phone-frame points ``(n, 3)``."""
+    K, dist, R, t = _camera_arrays(camera)
+    rvec, _ = cv2.Rodrigues(R)
+    uv, _ = cv2.projectPoints(np.asarray(points_mm, np.float64).reshape(-1, 1, 3), rvec, t, K, dist)
+    return uv.reshape(-1, 2)
+
+
+def phalanx_axis(cameras: Mapping, tips_uv: Mapping, axes_uv: Mapping, point_mm, min_angle_deg: float = 15.0):
+    """Phone-frame unit direction ``(3,)`` of the phalanx from its image directions in two views.
+
+    Each view's direction ``axes_uv[view]`` (signed toward the tip) at ``tips_uv[view]`` spans,
+    with the camera centre, a plane that holds the 3D axis; the axis is the two planes'
+    intersection, signed by the first view. None when fewer than two views are given or the
+    planes meet at less than ``min_angle_deg``. ``point_mm`` (a point near the tip, e.g. the
+    triangulated one) only signs the result.
+    """
+    views = [v for v in tips_uv if tips_uv[v] is not None and axes_uv.get(v) is not None
+             and np.all(np.isfinite(np.asarray(axes_uv[v], float))) and np.all(np.isfinite(np.asarray(tips_uv[v], float)))]
+    if len(views) < 2:
+        return None
+    normals = []
+    for v in views[:2]:
+        uv = np.asarray(tips_uv[v], float)
+        _, d1 = _ray(cameras[v], uv)
+        _, d2 = _ray(cameras[v], uv + 5.0 * np.asarray(axes_uv[v], float))
+        n = np.cross(d1, d2)
+        normals.append(n / np.linalg.norm(n))
+    a = np.cross(normals[0], normals[1])
+    s = float(np.linalg.norm(a))
+    if s < np.sin(np.radians(min_angle_deg)):
+        return None
+    a /= s
+    v0 = views[0]
+    p = _project(cameras[v0], np.stack([point_mm, np.asarray(point_mm, float) + a]))
+    return a if (p[1] - p[0]) @ np.asarray(axes_uv[v0], float) >= 0 else -a
+
+
+def vertex_offset(camera, tip_mm, axis_mm, radius_mm: float) -> np.ndarray:
+    """Image offset ``(2,)`` px from the silhouette's tip to the projected tip vertex.
+
+    The tip cap is modelled as a sphere of ``radius_mm`` whose far point along ``axis_mm`` is
+    the vertex ``tip_mm``. The silhouette point farthest along the projected axis is the
+    sphere's point in the direction of the axis's component across the line of sight, so the
+    vertex lies inside by about r·(1 − sin α)·f/Z (α between the axis and the line of sight).
+    """
+    X, a = np.asarray(tip_mm, float), np.asarray(axis_mm, float)
+    d = _centre(camera) - X
+    d /= np.linalg.norm(d)
+    n = a - (a @ d) * d
+    nn = np.linalg.norm(n)
+    if nn < 1e-9:  # seen exactly end-on: the silhouette has no tip along the axis
+        return np.zeros(2)
+    c = X - radius_mm * a
+    p = _project(camera, np.stack([X, c + radius_mm * n / nn]))
+    return p[0] - p[1]
+
+
+def rim_theta(camera, tip_mm, axis_mm, length_mm: float, rim_mm: float, centre_uv, margin: float = 1.05) -> float:
+    """Cut radius (px) around ``centre_uv`` that reaches the projected rim of the DIP end.
+
+    The rim is the circle of radius ``rim_mm`` about ``tip − length · axis`` across the axis;
+    the result is ``margin`` times its farthest projected point from ``centre_uv``.
+    """
+    X, a = np.asarray(tip_mm, float), np.asarray(axis_mm, float)
+    e1 = np.cross(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.cross(a, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    psi = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    rim = X - length_mm * a + rim_mm * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+    return float(margin * np.max(np.linalg.norm(_project(camera, rim) - np.asarray(centre_uv, float), axis=1)))
+
+
 def default_theta(
     camera, length_mm: float, tip_uv=None, *, tip_mm=None, factor: float = THETA_FACTOR,
     z_mm: float = SCREEN_REF_Z_MM, min_elevation_deg: float = 45.0, fallback_px: float = 42.0,
@@ -771,6 +943,106 @@ def detect_tip(
     return TipResult(np.asarray(tip, np.float64), refined, float(r), "", warnings, a, np.asarray(cands), m)
 
 
+def extreme_point(mask: np.ndarray, near_uv, direction, radius_px: float) -> np.ndarray:
+    """The point of the mask's contour farthest along ``direction`` within ``radius_px`` of ``near_uv``.
+
+    Pixels are squares, so the extreme is taken over their corners; corners within ½ px of
+    the farthest one along ``direction`` are averaged (a pixel row across it gives its middle).
+    Returns ``near_uv`` when no pixel is that close.
+    """
+    d = direction_vector(direction)
+    h, w = mask.shape
+    c = np.asarray(near_uv, float)
+    r = float(radius_px)
+    u0, u1 = max(int(np.floor(c[0] - r)), 0), min(int(np.ceil(c[0] + r)) + 1, w)
+    v0, v1 = max(int(np.floor(c[1] - r)), 0), min(int(np.ceil(c[1] + r)) + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return c
+    vs, us = np.nonzero(mask[v0:v1, u0:u1])
+    pts = np.stack([us + u0, vs + v0], 1).astype(float)
+    pts = pts[np.sum((pts - c) ** 2, axis=1) <= r * r]
+    if len(pts) == 0:
+        return c
+    corners = (pts[:, None, :] + 0.5 * np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]])).reshape(-1, 2)
+    along = corners @ d
+    return corners[along >= along.max() - 0.5].mean(0)
+
+
+def correct_vertices(
+    results: Mapping[str, TipResult], cameras: Mapping, tip_mm, length_mm: float,
+    settings: TipSettings = TipSettings(),
+) -> tuple[dict[str, TipResult], np.ndarray | None]:
+    """Move each view's tip onto the projected tip vertex where it lies inside the silhouette.
+
+    Module docstring, step 7. The phalanx's 3D axis comes from the views' image directions
+    (:func:`phalanx_axis`; :func:`chord_axis` in ``settings.chord_axis_views``, the refined
+    part's principal axis elsewhere); with the tip cap as a sphere of radius
+    ``settings.tip_radius_factor · length_mm``, :func:`vertex_offset` says how far inside each
+    view's vertex projects. Views where that is at least ``settings.vertex_min_px`` have
+    their tip shifted by it, the tip is triangulated again, and those views take its
+    projection as their tip (which also pulls them onto the other view's epipolar line),
+    with the cut redone around it at the radius that reaches the projected DIP end
+    (:func:`rim_theta`, never more than before; views with θ fixed by ``settings.theta_px``
+    keep it).
+
+    Parameters
+    ----------
+    results : view → :class:`TipResult` from :func:`detect_tip`.
+    cameras : view → camera.
+    tip_mm : (3,) the tip triangulated from ``results`` (or None: nothing is done).
+    length_mm : phalanx length.
+
+    Returns
+    -------
+    (results with the corrected views replaced, the corrected tip (3,) mm or ``tip_mm``).
+    """
+    ok = {v: r for v, r in results.items() if r.ok}
+    if settings.vertex_min_px is None or tip_mm is None or len(ok) < 2:
+        return dict(results), tip_mm
+    axes = {v: chord_axis(r.mask, r.tip_uv, r.axis_uv, r.theta_px) if v in settings.chord_axis_views
+            else r.axis_uv for v, r in ok.items()}
+    a = phalanx_axis(cameras, {v: r.tip_uv for v, r in ok.items()}, axes, tip_mm, settings.min_plane_angle_deg)
+    if a is None:
+        return dict(results), tip_mm
+    X = np.asarray(tip_mm, float)
+    for v in ok:  # the axis must point toward the tip in every view, not only the first
+        p = _project(cameras[v], np.stack([X, X + a]))
+        if (p[1] - p[0]) @ np.asarray(axes[v], float) <= 0:
+            return dict(results), tip_mm
+    radius = settings.tip_radius_factor * length_mm
+    moved = [v for v in ok if np.hypot(*vertex_offset(cameras[v], X, a, radius)) >= settings.vertex_min_px]
+    if not moved:
+        return dict(results), tip_mm
+    base = {v: r.tip_uv for v, r in ok.items()}
+    for v in moved:  # the model's silhouette tip: the contour's extreme along the projected axis
+        p = _project(cameras[v], np.stack([X, X + a]))
+        base[v] = extreme_point(ok[v].mask, ok[v].tip_uv, p[1] - p[0], ok[v].theta_px)
+        # Both are points of the tip cap, whose image radius is about this (θ ≈ 1.1·f·L/Z):
+        # farther apart, the axis does not fit this view.
+        if np.hypot(*(base[v] - ok[v].tip_uv)) > settings.tip_radius_factor / THETA_FACTOR * ok[v].theta_px:
+            return dict(results), tip_mm
+    for _ in range(2):  # the offsets depend a little on the tip's position
+        uv = {v: base[v] + (vertex_offset(cameras[v], X, a, radius) if v in moved else 0.0) for v in ok}
+        X_new, _ = triangulate(cameras, uv)
+        if X_new is None:
+            return dict(results), tip_mm
+        X = X_new
+    out = dict(results)
+    for v in moved:
+        r = ok[v]
+        tip = _project(cameras[v], X[None])[0]
+        theta = r.theta_px
+        if settings.theta_for(v) is None:
+            theta = min(theta, rim_theta(cameras[v], X, a, length_mm, settings.rim_radius_factor * length_mm, tip,
+                                          settings.rim_margin))
+        refined = disc_cut(r.mask, tip, theta)
+        c, ax = principal_axis(refined)
+        if np.all(np.isfinite(ax)) and ax @ (tip - c) < 0:
+            ax = -ax
+        out[v] = replace(r, tip_uv=np.asarray(tip, np.float64), refined=refined, theta_px=float(theta), axis_uv=ax)
+    return out, X
+
+
 def detect_tips(
     masks: Mapping[str, np.ndarray],
     cameras: Mapping,
@@ -788,7 +1060,9 @@ def detect_tips(
     more views find a tip whose rays pass within ``max_ray_gap_mm`` (RMS) of one point, and
     that point changes no view's θ by more than ``max_theta_ratio`` either way, its depth in
     each view gives θ and the views are detected again with it (the local refits depend on
-    θ). Views whose θ is fixed by ``settings.theta_px`` keep it.
+    θ). Views whose θ is fixed by ``settings.theta_px`` keep it. Then, with the tip
+    triangulated again, :func:`correct_vertices` moves the tips of views that see the phalanx
+    foreshortened onto the projected tip vertex (module docstring, step 7).
 
     Parameters
     ----------
@@ -800,7 +1074,8 @@ def detect_tips(
 
     Returns
     -------
-    ({view: TipResult}, tip (3,) mm in the phone frame or None when not triangulated).
+    ({view: TipResult}, tip (3,) mm in the phone frame (the corrected vertex where step 7
+    applied) or None when not triangulated).
     """
     out = {}
     for view, m in masks.items():
@@ -822,4 +1097,7 @@ def detect_tips(
     for view, m in masks.items():
         theta = default_theta(cameras[view], length_mm, tip_mm=X, factor=factor)
         out[view] = detect_tip(m, view, hand, digit, settings, theta_px=theta)
-    return out, X
+    X2, gap = triangulate(cameras, {v: r.tip_uv for v, r in out.items()})
+    if X2 is not None and gap <= max_ray_gap_mm:
+        X = X2
+    return correct_vertices(out, cameras, X, length_mm, settings)

@@ -13,7 +13,7 @@ Per session and variant: tip-vertex error (median, p95, max, mm), full rotation 
 (geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
 the fit alone after compilation (one chunk is fitted first to compile; the whole session is
 then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
-two stages with ``beta_final=0``, paper weight map, matched target, ``chunk=16``):
+two stages with ``beta_final=0.3``, tolerances 3e-2, paper weight map, matched target, ``chunk=16``):
 
 * solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
 * ``cold``: ``chunk=1``, every frame from its geometric initialisation;
@@ -22,6 +22,9 @@ two stages with ``beta_final=0``, paper weight map, matched target, ``chunk=16``
 * ``no-care``: ``LossSettings(uncertain_beyond=None)``, the refined mask fitted everywhere
   (the paper), instead of leaving out the finger pixels far from the tip;
 * ``no-prior``: no temporal prior on warm-started frames (the paper's independent fits);
+* ``smoothed``: the base fits after :func:`autolabel.smooth.smooth_poses` over the frames
+  with a usable fit, as ``autolabel label`` writes them (the strength is chosen per session
+  from the fits' scatter); not timed again (its fps is the base fit's);
 * ``truth-tips``: targets from the ground truth (extra): the exact distal masks and the
   projected tip vertex, so the same figures for clean and noisy sessions; it measures the
   fitter alone, not the masks → tips stage.
@@ -46,13 +49,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from autolabel import fit, losses, synth  # noqa: E402
+from autolabel import fit, losses, smooth, synth  # noqa: E402
 from autolabel.meshes import builtin  # noqa: E402
 
 TARGET_FPS = 30.0
 MAXED = [c for c in range(0, 32) if "max_steps" in fit.result_name(c)]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
-VARIANTS = ("base", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior", "truth-tips")
+VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
+            "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
@@ -60,6 +64,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
     r = dataclasses.replace
     table = {
         "base": (base, "detected"),
+        "smoothed": (base, "detected"),
         "gn": (r(base, solver="gn"), "detected"),
         "bfgs": (r(base, solver="bfgs"), "detected"),
         "gd": (r(base, solver="gd"), "detected"),
@@ -141,7 +146,7 @@ def main(argv=None) -> int:
             cams = rig.stacked(C.VIEWS)
             mesh = builtin(digit)
             ma = losses.MeshArrays.from_mesh(mesh)
-            cache = {}
+            cache, fitted = {}, {}
             for name in variants:
                 settings, source = variant(name, base)
                 key = (settings.loss, settings.silhouette, source)
@@ -154,12 +159,22 @@ def main(argv=None) -> int:
                     jax.block_until_ready(frames.init.rotvec)
                     cache[key] = (targets, frames, (t1 - t0) / n_frames)
                 targets, frames, prep_s = cache[key]
-                out, fit_s, compile_s = run_fit(ma, cams, frames, settings, compiled)
+                if name == "smoothed" and key in fitted:
+                    out, fit_s, compile_s = fitted[key]
+                else:
+                    out, fit_s, compile_s = run_fit(ma, cams, frames, settings, compiled)
+                    fitted.setdefault(key, (out, fit_s, 0.0))
                 tip_e, rot_e = C.pose_errors(out.pose, truth, mesh)
                 steps = np.asarray(out.steps)
                 res = np.asarray(out.result)
                 usable = (res == 0) | np.isin(res, MAXED)
                 good = targets.ok
+                if name == "smoothed":
+                    R = np.asarray(out.pose.rotation, np.float64)
+                    tips = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + np.asarray(out.pose.translation)
+                    R_s, tips_s, _ = smooth.smooth_poses(R, tips, good & usable)
+                    tip_e = np.linalg.norm(tips_s - truth.tip, axis=1)
+                    rot_e = C.rotation_error_deg(R_s, truth.rotation)
                 row = dict(
                     masks=noise_name, combo=f"{hand}-{digit}", variant=name,
                     tip_med=np.median(tip_e[good]), tip_p95=np.percentile(tip_e[good], 95), tip_max=tip_e[good].max(),

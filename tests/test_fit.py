@@ -18,6 +18,7 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from autolabel import fit, losses, synth, tips
@@ -190,3 +191,25 @@ def test_settings_reject_unknown_solver():
     assert len(fit.FitSettings(beta_final=None).stages()) == 1
     first, second = fit.FitSettings(beta_final=0.0).stages()
     assert second[0].beta == 0.0 and first[0].beta == fit.FitSettings().loss.beta
+
+
+def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
+    # A small nonlinear least-squares problem in 6 unknowns (exp/sin residuals, 40 of them).
+    A = jnp.asarray(np.random.default_rng(0).normal(size=(40, 6)), jnp.float32)
+
+    def fn(y, args):
+        return jnp.sin(A @ y) + 0.1 * jnp.exp(0.3 * (A @ y)) - args
+
+    target = fn(jnp.asarray([0.3, -0.2, 0.1, 0.5, -0.4, 0.2], jnp.float32), 0.0)
+    wrapped = fit._dense_jacobian(fn)
+    y = jnp.asarray([0.1, 0.0, -0.1, 0.2, 0.1, 0.0], jnp.float32)
+    v = jnp.arange(6, dtype=jnp.float32) / 6
+    r0, t0 = jax.jvp(lambda q: fn(q, target), (y,), (v,))
+    r1, t1 = jax.jvp(lambda q: wrapped(q, target), (y,), (v,))
+    np.testing.assert_allclose(r1, r0, rtol=1e-6)
+    np.testing.assert_allclose(t1, t0, rtol=1e-5, atol=1e-6)
+    solver = optx.LevenbergMarquardt(1e-6, 1e-6)
+    a = optx.least_squares(fn, solver, y, args=target, max_steps=50, throw=False)
+    b = optx.least_squares(wrapped, solver, y, args=target, max_steps=50, throw=False)
+    np.testing.assert_allclose(b.value, a.value, atol=1e-5)
+    np.testing.assert_allclose(b.value, [0.3, -0.2, 0.1, 0.5, -0.4, 0.2], atol=1e-3)

@@ -109,6 +109,11 @@ def test_accepted_tips_match_the_truth(labelled):
     # tip = R · mesh tip + translation, the contract's pose convention.
     mesh_tip = np.asarray(builtin("index").tip, np.float64)
     assert np.allclose(R @ mesh_tip + d["translation"][acc], d["tip"][acc], atol=1e-3)
+    # Smoothing moves a clean session's labels by a fraction of a millimetre at most, and
+    # only accepted frames; each row keeps its own fit in ``tip_fit``.
+    moved = np.linalg.norm(d["tip"] - d["tip_fit"], axis=1)
+    assert np.nanmax(moved[acc]) < 0.5, moved
+    assert np.array_equal(d["tip"][~acc], d["tip_fit"][~acc], equal_nan=True)
     # The 2D tips found on the masks are near the projected truth; fits overlap the masks.
     for j, v in enumerate(VIEWS):
         e2d = np.linalg.norm(d[f"tip_2d_{v}"][acc] - truth.tip_2d[idx[acc], j], axis=1)

@@ -57,8 +57,16 @@ def _read_masks(path, n):
     ]
 
 
+#: Steps 1-6 alone: the contour tip, before the two-view vertex correction (step 7).
+CONTOUR_ONLY = tips.TipSettings(vertex_min_px=None)
+
+
 def _evaluate(path, hand, digit):
-    """Detections (two-view θ) and truths for every frame and view of a session."""
+    """Detections (two-view θ) and truths for every frame and view of a session.
+
+    ``err_contour`` is the contour tip of steps 1-6 (vertex correction off) against the true
+    contour tip; everything else is the final detection (with the correction).
+    """
     truth = synth.load_truth(path)
     rig = load_rig(path / "rig.json")
     mesh = builtin(digit)
@@ -66,7 +74,8 @@ def _evaluate(path, hand, digit):
     out = {v: dict(err_vertex=[], err_contour=[], inside=[], axis_deg=[], kept=0, distal=0, rest_kept=0,
                    rest=0, results=[]) for v in VIEWS}
     for i, masks in enumerate(frames):
-        results, _ = tips.detect_tips(masks, rig, hand, digit, mesh.length_mm)
+        contour, X = tips.detect_tips(masks, rig, hand, digit, mesh.length_mm, CONTOUR_ONLY)
+        results, _ = tips.correct_vertices(contour, rig, X, mesh.length_mm)  # = detect_tips' default
         dip = {v: synth.project_cv(rig[v], truth.translation[i][None])[0][0] for v in VIEWS}
         for j, v in enumerate(VIEWS):
             r, o = results[v], out[v]
@@ -79,7 +88,7 @@ def _evaluate(path, hand, digit):
                 o["err_contour"].append(np.inf)
                 continue
             o["err_vertex"].append(float(np.hypot(*(r.tip_uv - vertex))))
-            o["err_contour"].append(float(np.hypot(*(r.tip_uv - ct))))
+            o["err_contour"].append(float(np.hypot(*(contour[v].tip_uv - ct))))
             axis = (vertex - dip[v]) / np.linalg.norm(vertex - dip[v])
             o["axis_deg"].append(float(np.degrees(np.arccos(np.clip(axis @ r.axis_uv, -1.0, 1.0)))))
             distal = truth.distal_mask[i, j]
@@ -118,11 +127,12 @@ def _fmt(e):
 @pytest.mark.parametrize("hand,digit", COMBOS)
 @pytest.mark.parametrize("view", VIEWS)
 def test_tip_on_contour(sessions, hand, digit, view):
-    """The detected tip is the contour point at the end of the phalanx axis."""
+    """Steps 1-6 find the contour point at the end of the phalanx axis."""
     e = sessions[hand, digit, False][view]["err_contour"]
     if (hand, digit, view) == END_ON:
         # The middle phalanx projects right behind the distal one and the part around the
         # tip loses the distal axis: over 10 seeds the median was 0.7-3.2 px, max up to 12 px.
+        # (The final tip is inside, on the vertex: test_tip_near_projected_vertex.)
         assert np.median(e) <= 4.0 and np.max(e) <= 15.0, f"{hand} {digit} {view}: {_fmt(e)}"
         return
     # Over 10 seeds (24-frame taps) the worst session had median 1.7, p90 2.4, max 4.3 px.
@@ -136,8 +146,14 @@ def test_tip_near_projected_vertex(sessions, hand, digit, view):
     """Where the tip vertex projects onto the contour (within 1 px), the tip is near it."""
     s = sessions[hand, digit, False][view]
     if (hand, digit, view) == END_ON:
-        # End-on: the vertex projects inside the silhouette, farther than any 2D tip can reach.
+        # End-on: the vertex projects inside the silhouette, farther than a contour point can
+        # reach; the two-view correction (the 3D axis, a spherical tip cap) puts the tip on it.
+        # Measured median 1.1, p90 1.9, max 2.4 px (the contour tip of steps 1-6: median 5.3,
+        # p90 6.7 px).
         assert np.median(s["inside"]) > 3.0, f"vertex inside by {_fmt(s['inside'])}"
+        e = s["err_vertex"]
+        assert np.median(e) <= 2.0 and np.percentile(e, 90) <= 4.0 and np.max(e) <= 6.0, \
+            f"{hand} {digit} {view}: {_fmt(e)}"
         return
     side_on = s["inside"] <= 1.0
     e = s["err_vertex"][side_on]
@@ -157,8 +173,9 @@ def test_cut_keeps_distal_removes_rest(sessions, hand, digit, view):
     if (hand, digit, view) == END_ON:
         # A disc around the tip of a phalanx seen end-on also covers the middle phalanx,
         # which projects right behind it; even θ from the true pose removes only ~0.9 of it.
-        # Over 10 seeds the session ratio was 0.73-0.82.
-        assert removed >= 0.70, f"removed {removed:.3f}"
+        # Over 10 seeds the session ratio was 0.73-0.82 with θ from the unforeshortened
+        # length; the corrected view's θ reaches the projected DIP end instead.
+        assert removed >= 0.80, f"removed {removed:.3f}"
     else:
         assert removed >= 0.90, f"removed {removed:.3f}"
 
@@ -168,8 +185,14 @@ def test_noisy_masks(sessions, hand, digit):
     """Segmenter-like masks (warped boundary, grown or eroded, blobs, holes) still give tips."""
     for view in VIEWS:
         s = sessions[hand, digit, True][view]
+        assert np.all(np.isfinite(s["err_vertex"])), f"{view}: a frame without a tip"
+        if (hand, digit, view) == END_ON:
+            # The corrected tip against the vertex: measured median 3.8, p90 5.5 px (the
+            # contour tip of steps 1-6: median 5.6, p90 9.2 px).
+            e = s["err_vertex"]
+            assert np.median(e) <= 4.5 and np.percentile(e, 90) <= 6.5, f"{hand} {digit} {view}: {_fmt(e)}"
+            continue
         e = s["err_contour"]
-        assert np.all(np.isfinite(e)), f"{view}: a frame without a tip"
         assert np.median(e) <= 3.5 and np.percentile(e, 90) <= 6.5, f"{hand} {digit} {view}: {_fmt(e)}"
 
 
@@ -179,20 +202,30 @@ def test_distal_only_masks(sessions, hand, digit):
     path = sessions[hand, digit, False]["path"]
     truth = synth.load_truth(path)
     rig = load_rig(path / "rig.json")
+    length = builtin(digit).length_mm
     err = {v: [] for v in VIEWS}
+    err_vertex = []
     for i in range(len(truth.stems)):
         masks = {v: truth.distal_mask[i, j] for j, v in enumerate(VIEWS)}
-        results, _ = tips.detect_tips(masks, rig, hand, digit, builtin(digit).length_mm)
+        contour, X = tips.detect_tips(masks, rig, hand, digit, length, CONTOUR_ONLY)
+        results, _ = tips.correct_vertices(contour, rig, X, length)
         for j, v in enumerate(VIEWS):
             dip = synth.project_cv(rig[v], truth.translation[i][None])[0][0]
             ct = contour_tip(truth.distal_mask[i, j], truth.tip_2d[i, j], dip)
-            err[v].append(np.hypot(*(results[v].tip_uv - ct)))
+            err[v].append(np.hypot(*(contour[v].tip_uv - ct)))
+            if (hand, digit, v) == END_ON:
+                err_vertex.append(np.hypot(*(results[v].tip_uv - truth.tip_2d[i, j])))
             assert results[v].refined.sum() >= 0.95 * masks[v].sum()
     for v in VIEWS:
         e = np.asarray(err[v])
         # Measured medians 0.4–1.7 px, except the rear right thumb (pointing at the camera,
         # its tip end seen nearly end-on): 2.1 px on the smoothed tap trajectory.
         assert np.median(e) <= 2.5 and np.max(e) <= 3.0, f"{v}: {_fmt(e)}"
+    if err_vertex:
+        # The corrected end-on tip against the vertex (the contour tip: 5-7 px off); without
+        # the middle phalanx the chords see the whole part: measured median 3.1, max 5.7 px.
+        e = np.asarray(err_vertex)
+        assert np.median(e) <= 3.5 and np.max(e) <= 6.5, f"vertex: {_fmt(e)}"
 
 
 @pytest.mark.parametrize("hand,digit", COMBOS)

@@ -59,6 +59,7 @@ SCHEMA = pa.schema([
     _field("rotation", _vec(9, layout="row-major 3x3, mesh frame -> phone frame")),
     _field("translation", _vec(3, unit="mm")),
     _field("tip", _vec(3, unit="mm")),
+    _field("tip_fit", _vec(3, unit="mm")),
     _field("tip_2d_rear", _vec(2, unit="px")),
     _field("tip_2d_top", _vec(2, unit="px")),
     _field("iou_rear", pa.float32()),
@@ -94,6 +95,7 @@ def make_row(
     rotation=None,
     translation=None,
     tip=None,
+    tip_fit=None,
     tip_2d_rear=None,
     tip_2d_top=None,
     iou_rear: float = math.nan,
@@ -123,7 +125,10 @@ def make_row(
     rotation:
         ``(3, 3)`` or ``(9,)`` row-major, mesh frame → phone frame.
     translation, tip:
-        ``(3,)`` mm in the phone frame.
+        ``(3,)`` mm in the phone frame: the label, after temporal smoothing
+        (:mod:`autolabel.smooth`) where it was applied.
+    tip_fit:
+        ``(3,)`` mm: the frame's own fit before smoothing (defaults to ``tip``).
     tip_2d_rear, tip_2d_top:
         ``(2,)`` px; NaN when the tip was not found in that view.
     accepted, reason:
@@ -148,7 +153,7 @@ def make_row(
     row = dict(
         session=session, frame=frame, index=index, hand=hand, digit=digit,
         label=digit if label is None else label,
-        rotation=rotation, translation=translation, tip=tip,
+        rotation=rotation, translation=translation, tip=tip, tip_fit=tip if tip_fit is None else tip_fit,
         tip_2d_rear=tip_2d_rear, tip_2d_top=tip_2d_top,
         iou_rear=iou_rear, iou_top=iou_top, loss=loss, steps=steps,
         tip_error_2d_rear=tip_error_2d_rear, tip_error_2d_top=tip_error_2d_top,

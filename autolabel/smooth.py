@@ -1,0 +1,192 @@
+"""Temporal smoothing of fitted poses, with the strength chosen from the data.
+
+Per-frame fits of noisy masks scatter around the true motion: a segmenter that grows a
+mask by a pixel in one view and shrinks it in the next frame moves a 35 px phalanx by a
+millimetre or two in depth, independently frame to frame. At 30 fps a fingertip's path is
+smooth, so a local polynomial fit over neighbouring frames (Savitzky–Golay, evaluated at
+each frame) removes most of that scatter; on clean masks the same window only rounds off
+the motion. The half-window is therefore chosen per track by Stein's unbiased risk
+estimate (SURE) of the linear smoother, ``‖y − S y‖² + 2σ² tr S − nσ²``, with the noise
+level σ estimated from fourth differences of the track, which a smooth motion barely has.
+``half_window = 0`` (no smoothing) has risk ``nσ²``, so smoothing is only chosen where it
+is expected to lower the error.
+
+Only frames marked ``ok`` are used and changed; gaps (rejected or missing frames) are
+bridged by fitting on the actual frame offsets, and a frame with too few usable neighbours
+is left as it was.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SmoothSettings:
+    """How fitted tracks are smoothed.
+
+    Attributes:
+        half_windows: candidate half-windows (frames each side); the one of least estimated
+            risk is used. ``(0,)`` disables smoothing.
+        order: degree of the local polynomial.
+        sigma_factor: the noise level used is this multiple of :func:`noise_sigma`. Fits
+            warm-started under a temporal prior err alike in consecutive frames, which
+            hides part of the noise from differences (by ~20 % on noisy synthetic sessions).
+    """
+
+    half_windows: tuple[int, ...] = (0, 2, 3, 4, 5, 6)
+    order: int = 2
+    sigma_factor: float = 1.25
+
+
+def _weights(offsets: np.ndarray, order: int) -> np.ndarray | None:
+    """Weights ``w`` with ``Σ w_j y_j`` the value at offset 0 of the least-squares polynomial."""
+    deg = min(order, len(offsets) - 2)
+    if deg < 0:
+        return None
+    X = np.vander(offsets.astype(np.float64), deg + 1, increasing=True)
+    # First row of the pseudo-inverse: the fitted polynomial's constant term.
+    return np.linalg.pinv(X)[0]
+
+
+def smoother_rows(ok: np.ndarray, half_window: int, order: int = 2) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Per frame ``i``: ``(neighbour indices, weights)`` of the local fit, or None to keep it.
+
+    Neighbours are ``ok`` frames within ``half_window`` of ``i``; frame ``i`` is among them.
+    """
+    ok = np.asarray(ok, bool)
+    n = len(ok)
+    rows: list = [None] * n
+    if half_window <= 0:
+        return rows
+    for i in np.flatnonzero(ok):
+        lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
+        idx = lo + np.flatnonzero(ok[lo:hi])
+        if len(idx) < order + 2:
+            continue
+        w = _weights(idx - i, order)
+        if w is not None:
+            rows[i] = (idx, w)
+    return rows
+
+
+def noise_sigma(values: np.ndarray, ok: np.ndarray) -> float:
+    """Robust per-coordinate noise level of a track ``(N, D)``, from its 4th differences.
+
+    For independent noise of variance σ², a 4th difference has variance 70σ²; a smooth
+    motion contributes little. The root mean square rather than a median: segmentation
+    noise is heavy-tailed (a mask grown by 2 px in one frame), and a median underestimated
+    σ by ~20 % on noisy synthetic sessions, which chose too little smoothing.
+    """
+    y = np.asarray(values, np.float64)
+    ok = np.asarray(ok, bool)
+    d = []
+    for i in range(len(y) - 4):
+        if ok[i : i + 5].all():
+            d.append(y[i] - 4 * y[i + 1] + 6 * y[i + 2] - 4 * y[i + 3] + y[i + 4])
+    if not d:
+        return float("nan")
+    return float(np.sqrt(np.mean(np.square(d)) / 70.0))
+
+
+def smoothing_risk(values: np.ndarray, ok: np.ndarray, half_window: int, sigma: float, order: int = 2) -> float:
+    """SURE of smoothing ``values (N, D)`` at ``half_window``, per usable frame and coordinate."""
+    y = np.asarray(values, np.float64)
+    rows = smoother_rows(ok, half_window, order)
+    used = np.flatnonzero(ok)
+    if len(used) == 0:
+        return float("nan")
+    risk = 0.0
+    for i in used:
+        r = rows[i]
+        if r is None:  # kept as is: residual 0, self-weight 1
+            risk += y.shape[1] * sigma**2
+            continue
+        idx, w = r
+        fit = w @ y[idx]
+        self_w = w[np.flatnonzero(idx == i)[0]]
+        risk += float(np.sum((y[i] - fit) ** 2)) + y.shape[1] * (2.0 * sigma**2 * self_w - sigma**2)
+    return risk / (len(used) * y.shape[1])
+
+
+def choose_half_window(values: np.ndarray, ok: np.ndarray, settings: SmoothSettings = SmoothSettings()) -> int:
+    """The candidate half-window of least estimated risk (0 where σ can't be estimated)."""
+    sigma = settings.sigma_factor * noise_sigma(values, ok)
+    if not np.isfinite(sigma):
+        return 0
+    risks = [smoothing_risk(values, ok, h, sigma, settings.order) for h in settings.half_windows]
+    return int(settings.half_windows[int(np.nanargmin(risks))]) if np.any(np.isfinite(risks)) else 0
+
+
+def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2) -> np.ndarray:
+    """``values (N, D)`` with every ``ok`` frame replaced by its local polynomial fit."""
+    y = np.asarray(values, np.float64)
+    out = y.copy()
+    for i, r in enumerate(smoother_rows(ok, half_window, order)):
+        if r is not None:
+            out[i] = r[1] @ y[r[0]]
+    return out
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = np.sin(angle)
+    return w * (0.5 if angle < 1e-6 else angle / (2.0 * s))
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    a = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if a < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / a**2 * (K @ K)
+
+
+def smooth_rotations(rotations: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2) -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` smoothed in the tangent space of each frame's own rotation."""
+    R = np.asarray(rotations, np.float64)
+    out = R.copy()
+    for i, r in enumerate(smoother_rows(ok, half_window, order)):
+        if r is None:
+            continue
+        idx, w = r
+        v = np.stack([_so3_log(R[i].T @ R[j]) for j in idx])
+        out[i] = R[i] @ _so3_exp(w @ v)
+    return out
+
+
+def smooth_poses(
+    rotations: np.ndarray, tips: np.ndarray, ok: np.ndarray, settings: SmoothSettings = SmoothSettings()
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Smoothed ``(rotations (N, 3, 3), tips (N, 3), half_window)`` of one track.
+
+    The half-window is chosen on the tip track (:func:`choose_half_window`) and used for
+    the rotations too. The caller rebuilds translations as ``tip − R · mesh_tip``.
+    """
+    h = choose_half_window(tips, ok, settings)
+    return smooth_rotations(rotations, ok, h, settings.order), smooth_track(tips, ok, h, settings.order), h
+
+
+def trend_residuals(values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2) -> np.ndarray:
+    """How far each ``ok`` frame of ``values (N, D)`` lies from its neighbours' local trend, ``(N,)``.
+
+    The leave-one-out residual of the local polynomial fit, ``|y_i − ŷ_i| / (1 − w_ii)``:
+    the distance from frame ``i`` to the polynomial fitted to the other ``ok`` frames within
+    ``half_window``. Fit noise of a frame shows up in full, a smooth motion hardly at all.
+    NaN where there are too few neighbours (and for frames not ``ok``).
+    """
+    y = np.asarray(values, np.float64)
+    ok = np.asarray(ok, bool)
+    out = np.full(len(y), np.nan)
+    for i, r in enumerate(smoother_rows(ok, half_window, order)):
+        if r is None or len(r[0]) < order + 3:
+            continue
+        idx, w = r
+        self_w = w[np.flatnonzero(idx == i)[0]]
+        if self_w < 1.0 - 1e-9:
+            out[i] = float(np.linalg.norm(y[i] - w @ y[idx])) / (1.0 - self_w)
+    return out
