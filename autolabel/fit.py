@@ -56,6 +56,10 @@ class FitSettings:
             roll direction otherwise keeps creeping by ~0.3° a step until ``max_steps``.
         loss: the loss weights of the first stage.
         beta_final: the tip weight of the second stage (``None``: a single stage).
+        beta_final_vertex: the second stage's tip weight in views whose tip is the projected
+            vertex (:attr:`autolabel.tips.TipResult.on_vertex`): such a tip has no contour
+            bias for ``beta_final`` to remove, so it keeps guiding the fit (``None``:
+            ``beta_final`` there too).
         silhouette: rasterizer settings (σ is also the matched targets' σ).
         chunk: frames per warm-started chunk.
         lanes: chunks solved side by side under ``vmap``.
@@ -82,6 +86,7 @@ class FitSettings:
     atol: float = 3e-2
     loss: LossSettings = LossSettings()
     beta_final: float | None = 0.3
+    beta_final_vertex: float | None = 1.0
     silhouette: SilhouetteSettings = SilhouetteSettings()
     chunk: int = 16
     lanes: int = 1
@@ -99,7 +104,8 @@ class FitSettings:
         first = (self.loss, self.silhouette)
         if self.beta_final is None:
             return (first,)
-        return first, (dataclasses.replace(self.loss, beta=self.beta_final), self.silhouette)
+        final = dataclasses.replace(self.loss, beta=self.beta_final, beta_vertex=self.beta_final_vertex)
+        return first, (final, self.silhouette)
 
 
 class FrameTargets(eqx.Module):

@@ -217,6 +217,7 @@ class FramePrep:
     refined: list = field(default_factory=list)
     full: list = field(default_factory=list)
     theta: np.ndarray = field(default_factory=lambda: np.full(2, 40.0))
+    on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(2, bool))
 
 
 def prepare_frame(stem: str, masks: dict[str, np.ndarray], session: Session, mesh: Mesh, settings: LabelSettings) -> FramePrep:
@@ -239,6 +240,7 @@ def prepare_frame(stem: str, masks: dict[str, np.ndarray], session: Session, mes
         prep.tips[j] = r.tip_uv
         prep.axes[j] = r.axis_uv
         prep.theta[j] = r.theta_px
+        prep.on_vertex[j] = r.on_vertex
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
     return prep
@@ -314,7 +316,8 @@ def frame_targets(preps: Sequence[FramePrep], session: Session, mesh_arrays: Mes
             m = p.refined[j] if p.refined else empty
             tip = p.tips[j] if not p.reason else None
             per_view.append(prepare_view(m, tip, float(p.theta[j]), fs.silhouette.window, fs.loss,
-                                         fs.silhouette.sigma, full_mask=p.full[j] if p.full else None))
+                                         fs.silhouette.sigma, full_mask=p.full[j] if p.full else None,
+                                         tip_on_vertex=bool(p.on_vertex[j])))
         views.append(stack(per_view))
     views = stack(views)
     ok = np.array([not p.reason for p in preps])

@@ -50,6 +50,8 @@ class LossSettings:
             its soft silhouette is 0.75 on the true boundary and ~1 px wider at 0.5
             (σ = 1): against a binary mask the optimum shrinks the silhouette, tilting and
             pushing the phalanx away from the cameras by about a millimetre.
+        beta_vertex: the tip weight in views whose 2D tip is the projected tip vertex rather
+            than a contour point (:attr:`ViewTargets.tip_on_vertex`); ``None``: ``beta``.
         uncertain_beyond: finger pixels (of the mask before the θ cut) farther than this
             fraction of θ from the tip are left out of every term: whether they belong to
             the distal phalanx is exactly what the cut guesses, and fitting the cut's arc
@@ -63,6 +65,7 @@ class LossSettings:
     tip_gain: float = 2.0
     target: str = "matched"
     uncertain_beyond: float | None = 0.8
+    beta_vertex: float | None = None
 
     def __post_init__(self):
         if self.weight not in ("paper", "tip"):
@@ -82,6 +85,8 @@ class ViewTargets(eqx.Module):
         scale: ``()`` sample pitch in view px.
         tip: ``(2,)`` the detected 2D tip (view px).
         tip_valid: ``()`` 1.0 where the tip was found, else 0.0.
+        tip_on_vertex: ``()`` 1.0 where the tip is the projected tip vertex (see
+            :attr:`autolabel.tips.TipResult.on_vertex`), else 0.0.
         col_target, row_target: ``(S,)`` the mask's column (row) sums over the whole view
             height (width), summed over each sample's ``scale`` columns (rows).
         constant: ``()`` the part of ``L_sil + α L_dist`` that the window cannot change.
@@ -95,6 +100,7 @@ class ViewTargets(eqx.Module):
     scale: Float[Array, ""]
     tip: Float[Array, "2"]
     tip_valid: Float[Array, ""]
+    tip_on_vertex: Float[Array, ""]
     col_target: Float[Array, "S"]
     row_target: Float[Array, "S"]
     constant: Float[Array, ""]
@@ -161,6 +167,7 @@ def prepare_view(
     origin=None,
     scale: int | None = None,
     full_mask: np.ndarray | None = None,
+    tip_on_vertex: bool = False,
 ) -> ViewTargets:
     """Targets of one view from its refined mask ``(H, W)`` and 2D tip (NumPy, outside jit).
 
@@ -169,7 +176,8 @@ def prepare_view(
     :func:`matched_target` (at ``sigma``, px²) at view pixel ``origin + scale · (j, i)``,
     as the silhouette is sampled; a binary target averages the ``scale × scale`` pixels
     around it instead. ``full_mask``, the mask before the θ cut, marks which pixels
-    ``settings.uncertain_beyond`` leaves out.
+    ``settings.uncertain_beyond`` leaves out. ``tip_on_vertex`` says the tip is the
+    projected vertex (``settings.beta_vertex`` then weighs it).
     """
     m = np.asarray(mask, np.float32)
     if m.ndim != 2:
@@ -225,6 +233,7 @@ def prepare_view(
         scale=jnp.asarray(float(s), jnp.float32),
         tip=jnp.asarray(tip_uv if tip_ok else (0.0, 0.0), jnp.float32),
         tip_valid=jnp.asarray(1.0 if tip_ok else 0.0, jnp.float32),
+        tip_on_vertex=jnp.asarray(1.0 if tip_ok and tip_on_vertex else 0.0, jnp.float32),
         col_target=jnp.asarray(col_t, jnp.float32),
         row_target=jnp.asarray(row_t, jnp.float32),
         constant=jnp.asarray(outside_sil + outside_dist, jnp.float32),
@@ -269,7 +278,10 @@ def view_residuals(
     col = (mass * counted.sum(0) - target.col_target) / jnp.sqrt(s * W)
     row = (mass * counted.sum(1) - target.row_target) / jnp.sqrt(s * H)
     dist = math.sqrt(settings.alpha) * jnp.concatenate([col, row])
-    tip = math.sqrt(settings.beta) * target.tip_valid * (tip_uv - target.tip)
+    weight = math.sqrt(settings.beta)
+    if settings.beta_vertex is not None:
+        weight = jnp.where(target.tip_on_vertex > 0, math.sqrt(settings.beta_vertex), weight)
+    tip = weight * target.tip_valid * (tip_uv - target.tip)
     return jnp.concatenate([sil, dist, tip])
 
 

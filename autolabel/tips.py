@@ -261,6 +261,8 @@ class TipResult:
             on failure.
         candidates: ``(k, 2)`` crossings of the last fitted curve with the contour (px).
         mask: ``(H, W)`` bool, the cleaned mask the curves were fitted to (None if none).
+        on_vertex: True where :func:`correct_vertices` put the tip on the projected vertex
+            (then it is not a contour point, and carries no foreshortening bias).
     """
 
     tip_uv: np.ndarray | None
@@ -271,6 +273,7 @@ class TipResult:
     axis_uv: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     mask: np.ndarray | None = field(default=None, repr=False)
+    on_vertex: bool = False
 
     @property
     def ok(self) -> bool:
@@ -1039,7 +1042,8 @@ def correct_vertices(
         c, ax = principal_axis(refined)
         if np.all(np.isfinite(ax)) and ax @ (tip - c) < 0:
             ax = -ax
-        out[v] = replace(r, tip_uv=np.asarray(tip, np.float64), refined=refined, theta_px=float(theta), axis_uv=ax)
+        out[v] = replace(r, tip_uv=np.asarray(tip, np.float64), refined=refined, theta_px=float(theta), axis_uv=ax,
+                         on_vertex=True)
     return out, X
 
 

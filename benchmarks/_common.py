@@ -63,9 +63,11 @@ def build_targets(
             found = [res[v].tip_uv if res[v].ok else None for v in VIEWS]
             theta = [res[v].theta_px if res[v].ok else FALLBACK_THETA_PX for v in VIEWS]
             axes = [res[v].axis_uv for v in VIEWS]
+            on_vertex = [res[v].on_vertex for v in VIEWS]
         elif source == "truth":
             refined = [truth.distal_mask[i, j] for j in range(2)]
             full = [None, None]  # the distal masks are exact: nothing is uncertain
+            on_vertex = [True, True]  # the projected tip vertex itself
             found = [truth.tip_2d[i, j] if truth.present[i] else None for j in range(2)]
             theta = [tips.default_theta(rig[v], mesh.length_mm, tip_mm=truth.tip[i]) if truth.present[i]
                      else FALLBACK_THETA_PX for v in VIEWS]
@@ -83,7 +85,7 @@ def build_targets(
                 tips_uv[i, j] = found[j]
                 axes_uv[i, j] = axes[j]
             per_view.append(losses.prepare_view(refined[j], found[j], theta[j], window, loss_settings, sigma,
-                                                full_mask=full[j]))
+                                                full_mask=full[j], tip_on_vertex=on_vertex[j]))
         ok[i] = all(f is not None for f in found) and np.all(np.isfinite(axes_uv[i]))
         views.append(fit.stack(per_view))
     err = np.linalg.norm(tips_uv - truth.tip_2d, axis=-1)

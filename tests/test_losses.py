@@ -344,3 +344,21 @@ def test_prepare_view_validates_shapes():
     t = losses.prepare_view(np.zeros((100, 80), bool), None, 40.0, 32)
     assert t.mask.shape == (32, 32) and t.weight.shape == (32, 32) and t.col_target.shape == (32,)
     assert t.image_size == (80, 100)
+
+
+def test_tip_weight_of_vertex_tips():
+    # The tip residual is sqrt(β)·(projected − detected), with β_vertex where the detected
+    # tip is the projected vertex itself.
+    mask = np.zeros((64, 64), bool)
+    mask[20:40, 10:50] = True
+    A = jnp.zeros((32, 32), jnp.float32)
+    proj = jnp.asarray([13.0, 34.0], jnp.float32)
+    for on_vertex, expected in ((False, 0.5), (True, 2.0)):
+        s = losses.LossSettings(beta=0.25, beta_vertex=4.0)
+        t = losses.prepare_view(mask, (10.0, 30.0), 20.0, 32, s, tip_on_vertex=on_vertex)
+        r = losses.view_residuals(A, proj, t, s)
+        np.testing.assert_allclose(r[-2:], expected * np.array([3.0, 4.0]), rtol=1e-6)
+    # Without beta_vertex every tip weighs sqrt(β).
+    s = losses.LossSettings(beta=0.25)
+    t = losses.prepare_view(mask, (10.0, 30.0), 20.0, 32, s, tip_on_vertex=True)
+    np.testing.assert_allclose(losses.view_residuals(A, proj, t, s)[-2:], [1.5, 2.0], rtol=1e-6)
