@@ -8,8 +8,9 @@ mode Jacobians (6 tangents against thousands of residuals); BFGS and plain gradi
 (the paper's) minimise the scalar instead, for comparison.
 
 A solve runs in two stages: first with the tip term (β), which pulls the mesh into the
-basin quickly; then with ``beta_final`` (0 by default), which removes the tip term's bias
-where a foreshortened phalanx's contour tip and its tip vertex part.
+basin quickly; then with ``beta_final`` (0.3 by default), which removes most of the tip
+term's bias where a foreshortened phalanx's contour tip and its tip vertex part. A frame
+warm-started from its predecessor is already in the basin and runs the second stage only.
 
 Sequences: :func:`fit_sequence` runs chunks of consecutive frames through ``lax.scan``,
 each frame starting from the previous frame's solution, or from its geometric
@@ -64,6 +65,8 @@ class FitSettings:
         chunk: frames per warm-started chunk.
         lanes: chunks solved side by side under ``vmap``.
         learning_rate: gradient descent's step size.
+        warm_skips_first_stage: a warm-started frame goes straight to the second stage: its
+            start is already in the basin that the first stage's tip term is there to find.
         warm_margin: a frame starts from the previous frame's orientation (placed at its own
             triangulated tip) unless that start's loss exceeds this multiple of the geometric
             initialisation's: the initialisation always matches the 2D tips, so an equal-loss
@@ -87,6 +90,7 @@ class FitSettings:
     loss: LossSettings = LossSettings()
     beta_final: float | None = 0.3
     beta_final_vertex: float | None = 1.0
+    warm_skips_first_stage: bool = True
     silhouette: SilhouetteSettings = SilhouetteSettings()
     chunk: int = 16
     lanes: int = 1
@@ -115,11 +119,14 @@ class FrameTargets(eqx.Module):
         views: :class:`ViewTargets` with a leading view axis (rear, top).
         init: the geometric initial pose.
         valid: ``()`` bool, False for frames not to be fitted (padding, no finger).
+        init_loss: ``()`` the first stage's loss at ``init``, as :func:`geometric_init` scored
+            it (``return_loss=True``); ``None``: computed when needed.
     """
 
     views: ViewTargets
     init: Pose
     valid: jax.Array
+    init_loss: jax.Array | None = None
 
 
 class FitOutput(eqx.Module):
@@ -174,42 +181,57 @@ def _pivot_pose(start: Pose, delta, mesh: MeshArrays) -> Pose:
 def solve_frame(
     start: Pose, mesh: MeshArrays, cameras: Camera, views: ViewTargets, settings: FitSettings,
     warm: jax.Array | bool = False,
-) -> tuple[Pose, jax.Array, jax.Array]:
+) -> tuple[Pose, jax.Array, jax.Array, jax.Array]:
     """Solve one frame from ``start`` through every stage.
 
     With ``warm`` (``start`` is the previous frame's solution) the temporal prior of
-    ``settings`` is added. Returns ``(pose, steps, result)``: the final pose, the total
-    number of steps and the worst optimistix result code over the stages (0 = successful).
+    ``settings`` is added, and with ``settings.warm_skips_first_stage`` the first stage is
+    skipped. Returns ``(pose, steps, result, loss)``: the final pose, the total number of
+    steps, the worst optimistix result code over the stages (0 = successful) and the loss
+    (5) of the final stage at the pose, prior excluded (from the solver's last residuals for
+    the least-squares solvers, which hold them already).
     """
     solver = _solver(settings)
-    steps = jnp.zeros((), jnp.int32)
-    result = jnp.zeros((), jnp.int32)
-    pose = start
     prior = jnp.where(warm, 1.0, 0.0) * jnp.sqrt(jnp.asarray(
         [settings.prior_per_rad2] * 3 + [settings.prior_per_mm2] * 3, jnp.float32))
-    for loss_settings, sil in settings.stages():
 
-        def fn(delta, args, loss_settings=loss_settings, sil=sil):
-            p0, offset = args
-            p = _pivot_pose(p0, delta, mesh)
-            r = residuals(p, mesh, cameras, views, sil, loss_settings)
-            r = jnp.concatenate([r, prior * (offset + delta)])
+    def stage(state, loss_settings, sil):
+        # The prior is on the whole move from ``start`` (``offset``): the stages' deltas add up
+        # (to first order).
+        pose, offset, steps, result, _ = state
+
+        def fn(delta, args):
+            p0, off = args
+            r = residuals(_pivot_pose(p0, delta, mesh), mesh, cameras, views, sil, loss_settings)
+            r = jnp.concatenate([r, prior * (off + delta)])
             return r if settings.solver in ("lm", "gn") else jnp.sum(r * r)
 
         y0 = jnp.zeros(6, jnp.float32)
-        # The prior is on the whole move from ``start``: the stages' deltas add up (to first order).
-        kwargs = dict(args=(pose, offset if pose is not start else jnp.zeros(6, jnp.float32)),
-                      max_steps=settings.max_steps, throw=False)
+        kwargs = dict(args=(pose, offset), max_steps=settings.max_steps, throw=False)
         if settings.solver in ("lm", "gn"):
             sol = optx.least_squares(_dense_jacobian(fn), solver, y0, options={"jac": "fwd"}, **kwargs)
         else:
             sol = optx.minimise(fn, solver, y0, **kwargs)
         # A stage that ran out of steps still improved the pose: keep its last iterate.
-        offset = kwargs["args"][1] + sol.value
         pose = _pivot_pose(pose, sol.value, mesh)
-        steps = steps + sol.stats["num_steps"].astype(jnp.int32)
-        result = jnp.maximum(result, _result_code(sol.result))
-    return pose, steps, result
+        if settings.solver in ("lm", "gn"):  # residuals at the last accepted iterate, prior last
+            r = sol.state.f_info.residual[:-6]
+            loss = jnp.sum(r * r) + jnp.sum(views.constant)
+        else:
+            loss = total_loss(pose, mesh, cameras, views, sil, loss_settings)
+        return (pose, offset + sol.value, steps + sol.stats["num_steps"].astype(jnp.int32),
+                jnp.maximum(result, _result_code(sol.result)), loss)
+
+    state = (start, jnp.zeros(6, jnp.float32), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
+             jnp.zeros((), jnp.float32))
+    stages = settings.stages()
+    for k, (loss_settings, sil) in enumerate(stages):
+        if k == 0 and len(stages) > 1 and settings.warm_skips_first_stage:
+            state = jax.lax.cond(warm, lambda st: st, lambda st: stage(st, loss_settings, sil), state)
+        else:
+            state = stage(state, loss_settings, sil)
+    pose, _, steps, result, loss = state
+    return pose, steps, result, loss
 
 
 def _usable(code: jax.Array) -> jax.Array:
@@ -245,6 +267,12 @@ def _frame_loss(pose, mesh, cameras, views, settings: FitSettings):
     return total_loss(pose, mesh, cameras, views, settings.stages()[-1][1], settings.loss)
 
 
+def _start_loss(pose, mesh, cameras, views, settings: FitSettings):
+    """The first stage's loss (as :func:`geometric_init` scores its hypotheses)."""
+    loss_settings, sil = settings.stages()[0]
+    return total_loss(pose, mesh, cameras, views, sil, loss_settings)
+
+
 def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> FitOutput:
     """Warm-started solves over one chunk ``(C, ...)`` with ``lax.scan``."""
 
@@ -254,20 +282,21 @@ def _scan_chunk(mesh, cameras, chunk: FrameTargets, settings: FitSettings) -> Fi
         # views put it (the geometric initialisation's tip).
         tip_now = frame.init.apply(mesh.tip[None])[0]
         tracked = Pose(prev.rotvec, tip_now - prev.rotation @ mesh.tip)
-        l_prev = _frame_loss(tracked, mesh, cameras, frame.views, settings)
-        l_init = _frame_loss(frame.init, mesh, cameras, frame.views, settings)
+        # Both starts scored with the first stage's settings, as geometric_init scores.
+        l_prev = _start_loss(tracked, mesh, cameras, frame.views, settings)
+        l_init = frame.init_loss if frame.init_loss is not None else _start_loss(
+            frame.init, mesh, cameras, frame.views, settings)
         warm = prev_ok & (l_prev <= settings.warm_margin * l_init)
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, frame.init)
 
         def run(_):
-            pose, steps, result = solve_frame(start, mesh, cameras, frame.views, settings, warm)
-            return pose, steps, result
+            return solve_frame(start, mesh, cameras, frame.views, settings, warm)
 
         def skip(_):
-            return start, jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32)
+            loss = _frame_loss(start, mesh, cameras, frame.views, settings)
+            return start, jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32), loss
 
-        pose, steps, result = jax.lax.cond(frame.valid, run, skip, None)
-        loss = _frame_loss(pose, mesh, cameras, frame.views, settings)
+        pose, steps, result, loss = jax.lax.cond(frame.valid, run, skip, None)
         ok = frame.valid & _usable(result) & jnp.isfinite(loss)
         carry = (jax.tree.map(lambda a, b: jnp.where(ok, a, b), pose, prev), ok)
         return carry, FitOutput(pose, loss, steps, result, warm)
@@ -422,8 +451,12 @@ def geometric_init(
     ok: np.ndarray,
     default_axis: np.ndarray,
     settings: FitSettings = FitSettings(),
-) -> Pose:
+    return_loss: bool = False,
+) -> Pose | tuple[Pose, jax.Array]:
     """Start poses ``(N,)`` from the two views' 2D tips and mask axes, best of the hypotheses.
+
+    With ``return_loss`` also the first stage's loss of each start ``(N,)`` (for
+    :attr:`FrameTargets.init_loss`).
 
     Args:
         mesh, cameras: mesh arrays and the stacked (rear, top) cameras.
@@ -453,7 +486,8 @@ def geometric_init(
     scores = _score_hypotheses(mesh, cameras, views, rv, tr, settings)
     best = jnp.argmin(jnp.where(jnp.isfinite(scores), scores, jnp.inf), axis=1)
     idx = jnp.arange(n)
-    return Pose(rv[idx, best], tr[idx, best])
+    pose = Pose(rv[idx, best], tr[idx, best])
+    return (pose, scores[idx, best]) if return_loss else pose
 
 
 def stack(items):

@@ -328,9 +328,9 @@ def frame_targets(preps: Sequence[FramePrep], session: Session, mesh_arrays: Mes
     else:  # a thumb reaches across the screen from its hand's side
         default_axis = np.array([1.0 if session.hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2)
     cams_list = [session.rig[v] for v in VIEWS]
-    init = geometric_init(mesh_arrays, cams_list, session.rig.stacked(VIEWS), views, np.nan_to_num(tips_uv),
-                          axes_uv, ok, default_axis, fs)
-    return FrameTargets(views, init, jnp.asarray(ok))
+    init, init_loss = geometric_init(mesh_arrays, cams_list, session.rig.stacked(VIEWS), views,
+                                     np.nan_to_num(tips_uv), axes_uv, ok, default_axis, fs, return_loss=True)
+    return FrameTargets(views, init, jnp.asarray(ok), init_loss)
 
 
 def label_chunk(

@@ -95,11 +95,11 @@ def build_targets(
 def init_frames(targets: Targets, rig: Rig, mesh_arrays, settings: fit.FitSettings) -> fit.FrameTargets:
     """Geometric initial poses and the :class:`autolabel.fit.FrameTargets` of a session."""
     cams = rig.stacked(VIEWS)
-    init = fit.geometric_init(
+    init, init_loss = fit.geometric_init(
         mesh_arrays, [rig[v] for v in VIEWS], cams, targets.views, np.nan_to_num(targets.tips_uv),
-        np.nan_to_num(targets.axes_uv), targets.ok, DEFAULT_AXIS, settings,
+        np.nan_to_num(targets.axes_uv), targets.ok, DEFAULT_AXIS, settings, return_loss=True,
     )
-    return fit.FrameTargets(targets.views, init, jnp.asarray(targets.ok))
+    return fit.FrameTargets(targets.views, init, jnp.asarray(targets.ok), init_loss)
 
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ Per session and variant: tip-vertex error (median, p95, max, mm), full rotation 
 (geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
 the fit alone after compilation (one chunk is fitted first to compile; the whole session is
 then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
-two stages with ``beta_final=0.3``, tolerances 3e-2, paper weight map, matched target, ``chunk=16``):
+two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper weight map, matched target, ``chunk=16``):
 
 * solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
 * ``cold``: ``chunk=1``, every frame from its geometric initialisation;
@@ -22,6 +22,8 @@ two stages with ``beta_final=0.3``, tolerances 3e-2, paper weight map, matched t
 * ``no-care``: ``LossSettings(uncertain_beyond=None)``, the refined mask fitted everywhere
   (the paper), instead of leaving out the finger pixels far from the tip;
 * ``no-prior``: no temporal prior on warm-started frames (the paper's independent fits);
+* ``warm-both``: warm-started frames run both stages too (by default they skip the first,
+  tip-guided one);
 * ``smoothed``: the base fits after :func:`autolabel.smooth.smooth_poses` over the frames
   with a usable fit, as ``autolabel label`` writes them (the strength is chosen per session
   from the fits' scatter); not timed again (its fps is the base fit's);
@@ -56,7 +58,7 @@ TARGET_FPS = 30.0
 MAXED = [c for c in range(0, 32) if "max_steps" in fit.result_name(c)]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
-            "truth-tips")
+            "warm-both", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
@@ -74,6 +76,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "binary": (r(base, loss=r(base.loss, target="binary")), "detected"),
         "no-care": (r(base, loss=r(base.loss, uncertain_beyond=None)), "detected"),
         "no-prior": (r(base, prior_per_rad2=0.0, prior_per_mm2=0.0), "detected"),
+        "warm-both": (r(base, warm_skips_first_stage=False), "detected"),
         "truth-tips": (base, "truth"),
     }
     return table[name]

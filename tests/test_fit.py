@@ -213,3 +213,16 @@ def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
     b = optx.least_squares(wrapped, solver, y, args=target, max_steps=50, throw=False)
     np.testing.assert_allclose(b.value, a.value, atol=1e-5)
     np.testing.assert_allclose(b.value, [0.3, -0.2, 0.1, 0.5, -0.4, 0.2], atol=1e-3)
+
+
+def test_reported_loss_is_the_final_stage_loss_at_the_pose(runs):
+    # The loss comes from the solver's last residuals; it must be the loss (5) at the pose.
+    loss_settings, sil = SETTINGS.stages()[-1]
+    for key in (("right-index", "detected"), ("left-thumb", "detected")):
+        r = runs[key]
+        for i in np.flatnonzero(r["ok"]):
+            pose = jax.tree.map(lambda x: jnp.asarray(x[i]), r["out"].pose)
+            views = jax.tree.map(lambda x: x[i], r["frames"].views)
+            expected = float(losses.total_loss(pose, r["arrays"], r["cams"], views, sil, loss_settings))
+            got = float(r["out"].loss[i])
+            assert abs(got - expected) <= 1e-3 * expected + 1e-3, (key, i, got, expected)
