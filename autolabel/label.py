@@ -54,7 +54,7 @@ class QualitySettings:
     """Thresholds that accept or reject a fit.
 
     Defaults from ``benchmarks/bench_flags.py`` (eight noisy synthetic sessions, four with
-    harsher noise, 192 fits, 22 of them > 5 mm off): they reject 59 % of the bad fits and
+    harsher noise, 192 fits, 23 of them > 5 mm off): they reject 57 % of the bad fits and
     12 % of the good ones. No point of the grid met both ≥ 90 % and ≤ 5 %: the bad fits are
     the tail of a harsh session's continuous scatter (fits 4–8 mm off whose silhouettes
     match their corrupted masks), not outliers that a figure can single out.
@@ -69,7 +69,7 @@ class QualitySettings:
             neighbours within ``trend_half_window`` frames (leave-one-out, within the chunk;
             :func:`autolabel.smooth.trend_residuals`). The errors of noisy-mask fits scatter
             from frame to frame, so this is the figure that follows a frame's own error most
-            closely (AUC 0.87 against IoU's 0.74 on ``bench_flags``' sessions).
+            closely (AUC 0.86 against IoU's 0.63 on ``bench_flags``' sessions).
         trend_half_window: neighbours each side for ``max_trend_mm``.
     """
 
