@@ -20,7 +20,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax.numpy as jnp
 import numpy as np
+
+from .rasterizer import so3_exp, so3_log
 
 
 @dataclass(frozen=True)
@@ -130,32 +133,23 @@ def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: in
     return out
 
 
-def _so3_log(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = np.sin(angle)
-    return w * (0.5 if angle < 1e-6 else angle / (2.0 * s))
-
-
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    a = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if a < 1e-9:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / a**2 * (K @ K)
-
-
 def smooth_rotations(rotations: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2) -> np.ndarray:
     """Rotations ``(N, 3, 3)`` smoothed in the tangent space of each frame's own rotation."""
     R = np.asarray(rotations, np.float64)
     out = R.copy()
-    for i, r in enumerate(smoother_rows(ok, half_window, order)):
-        if r is None:
-            continue
-        idx, w = r
-        v = np.stack([_so3_log(R[i].T @ R[j]) for j in idx])
-        out[i] = R[i] @ _so3_exp(w @ v)
+    rows = [(i, r) for i, r in enumerate(smoother_rows(ok, half_window, order)) if r is not None]
+    if not rows:
+        return out
+    # Every (frame, neighbour) relative rotation through one batched log, one batched exp.
+    rel = np.concatenate([np.einsum("ji,njk->nik", R[i], R[idx]) for i, (idx, _) in rows])
+    logs = np.asarray(so3_log(jnp.asarray(rel, jnp.float32)), np.float64)
+    means, k = [], 0
+    for _, (idx, w) in rows:
+        means.append(w @ logs[k : k + len(idx)])
+        k += len(idx)
+    steps = np.asarray(so3_exp(jnp.asarray(np.stack(means), jnp.float32)), np.float64)
+    for (i, _), step in zip(rows, steps):
+        out[i] = R[i] @ step
     return out
 
 
