@@ -63,7 +63,8 @@ class FitSettings:
             ``beta_final`` there too).
         silhouette: rasterizer settings (σ is also the matched targets' σ).
         chunk: frames per warm-started chunk.
-        lanes: chunks solved side by side under ``vmap``.
+        lanes: chunks solved side by side under ``vmap`` (where the ``lax.cond`` branches
+            that skip padding and a warm frame's first stage become selects that run both).
         learning_rate: gradient descent's step size.
         warm_skips_first_stage: a warm-started frame goes straight to the second stage: its
             start is already in the basin that the first stage's tip term is there to find.
