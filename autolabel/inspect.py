@@ -698,7 +698,8 @@ def plot_timeline(arrays: Mapping[str, np.ndarray], session: str, quality: Mappi
     """Loss, IoU (rear, top), steps and tip (x, y, z) over the frame index of one session.
 
     Accepted rows are blue dots, rejected ones red crosses, rows never fitted grey bands; the
-    minimum IoU is a dotted line.
+    minimum IoU is a dotted line. The tip panel draws the labels as lines and each frame's own
+    fit (``tip_fit``, before temporal smoothing) as faint dots.
     """
     quality = quality or {}
     sel = arrays["session"] == session
@@ -725,10 +726,13 @@ def plot_timeline(arrays: Mapping[str, np.ndarray], session: str, quality: Mappi
     axes[2].bar(idx, steps, color=np.where(acc, ACCEPTED_COLOUR, REJECTED_COLOUR), width=0.8)
     axes[2].set_ylabel("steps")
     tip = get("tip")
+    raw = get("tip_fit") if "tip_fit" in arrays else tip
     for c, name in enumerate("xyz"):
-        axes[3].plot(idx, tip[:, c], "-", lw=1, label=name)
+        line, = axes[3].plot(idx, tip[:, c], "-", lw=1, label=name)
+        # Each frame's own fit, where temporal smoothing moved the label away from it.
+        axes[3].plot(idx, raw[:, c], ".", ms=3, alpha=0.5, color=line.get_color())
         axes[3].plot(idx[~acc], tip[~acc, c], "x", ms=4, color=REJECTED_COLOUR)
-    axes[3].set_ylabel("tip (mm)")
+    axes[3].set_ylabel("tip (mm): label, · fit")
     axes[3].set_xlabel("frame index")
     axes[3].legend(fontsize=8, ncol=3, loc="best")
     unfitted = idx[~(np.isfinite(loss) & np.all(np.isfinite(tip), axis=1))]
