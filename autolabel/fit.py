@@ -158,7 +158,7 @@ def _dense_jacobian(fn):
     several times (Levenberg–Marquardt: the damped normal equations, the trust region's
     predicted reduction). Left to ``jax.linearize``, each application re-runs the
     rasterizer's tangent contraction; computing the 6 columns once (``jacfwd``) and storing
-    them makes every later application a small matmul. Measured: LM 1.5× faster per step,
+    them makes every later application a small matmul. Measured: LM 1.4× faster per frame,
     same iterates. Differentiates in ``delta`` only (``args`` are treated as constants).
     """
 
