@@ -7,11 +7,13 @@ The orchestration of DESIGN.md's data flow, one session chunk at a time::
                                                          rows + quality ─▶ DatasetWriter
 
 Every frame gets a row. Frames that cannot or should not be fitted (no finger, a finger in
-one view only, a tip not found) are rows with ``accepted = False`` and a ``reason``; fits
-are judged by :class:`QualitySettings` on their own fit; the accepted ones of a chunk are
-then smoothed in time (:mod:`autolabel.smooth`, whose strength is chosen per chunk from
-the fits' scatter, so clean sessions stay nearly as fitted); ``tip_fit`` keeps each frame's
-own fit. Chunks are written as they finish, so an interrupted run keeps every finished
+one view only, a tip not found) are rows with ``accepted = False`` and a ``reason``.
+:func:`judge_track` does the rest (:class:`QualitySettings`): each fit is checked on its
+own, the fits that pass are smoothed in time (:mod:`autolabel.smooth`, whose strength is
+chosen from the fits' scatter, so clean sessions stay nearly as fitted), and each label is
+checked for its expected error; ``tip_fit`` keeps each frame's own fit. A chunk is fitted
+with a few frames of context on each side, so chunk edges are judged and smoothed like any
+other frame. Chunks are written as they finish, so an interrupted run keeps every finished
 chunk and ``resume=True`` skips them.
 """
 
@@ -39,7 +41,7 @@ from .meshes import Mesh, builtin
 from .preprocess import preprocess_session
 from .rasterizer import Pose, Rig, RigError, load_rig, project
 from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
-from .smooth import SmoothSettings, smooth_poses, trend_residuals
+from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_rotations, smooth_track, trend_residuals
 from .tips import TipSettings, detect_tips
 
 VIEWS = ("rear", "top")
@@ -51,13 +53,15 @@ class SessionError(ValueError):
 
 @dataclass(frozen=True)
 class QualitySettings:
-    """Thresholds that accept or reject a fit.
+    """Thresholds that accept or reject a frame, in two steps.
 
-    Defaults from ``benchmarks/bench_flags.py`` (eight noisy synthetic sessions, four with
-    harsher noise, 192 fits, 23 of them > 5 mm off): they reject 57 % of the bad fits and
-    12 % of the good ones. No point of the grid met both ≥ 90 % and ≤ 5 %: the bad fits are
-    the tail of a harsh session's continuous scatter (fits 4–8 mm off whose silhouettes
-    match their corrupted masks), not outliers that a figure can single out.
+    First each fit is checked (``min_iou`` … ``min_trend_mm``); the fits that
+    pass are smoothed in time (:mod:`autolabel.smooth`), and each smoothed label is then
+    checked for its expected error (``max_label_sigma_mm``). Defaults from
+    ``benchmarks/bench_flags.py``, whose docstring gives the figures they reach. The fit
+    checks are loose on purpose, for gross failures only: every fit they remove costs its
+    neighbours' labels some smoothing, and on noisy sessions tighter ones made more labels
+    wrong than they caught.
 
     Attributes:
         min_iou: the fitted silhouette's IoU with the refined mask, in each view.
@@ -65,24 +69,42 @@ class QualitySettings:
         max_jump_mm: a fitted tip farther than this from its fitted neighbours on both
             sides (per frame at 30 fps, scaled by the session's fps) is an implausible jump;
             a spike, not a fast motion, since a real motion stays near one neighbour.
-        max_trend_mm: a fitted tip farther than this from the quadratic trend of its fitted
-            neighbours within ``trend_half_window`` frames (leave-one-out, within the chunk;
-            :func:`autolabel.smooth.trend_residuals`). The errors of noisy-mask fits scatter
-            from frame to frame, so this is the figure that follows a frame's own error most
-            closely (AUC 0.86 against IoU's 0.63 on ``bench_flags``' sessions).
-        trend_half_window: neighbours each side for ``max_trend_mm``.
+        max_trend_ratio, min_trend_mm: a fitted tip is an outlier when its distance from
+            the quadratic trend of its neighbours within ``trend_half_window`` frames
+            (leave-one-out; :func:`autolabel.smooth.trend_residuals`) exceeds
+            ``min_trend_mm`` and, standardized by its expected scatter, ``max_trend_ratio``
+            times the track's median. Relative, because fits of noisy masks scatter a few mm
+            without being outliers (their labels are what smoothing is for), while on clean
+            masks a 3 mm spike is one.
+        trend_half_window: neighbours each side for the trend.
+        max_label_sigma_mm: a label's expected 3D error, ``σ · sqrt(3 · Σ w²)``: the
+            track's fit scatter σ (per coordinate, :func:`autolabel.smooth.noise_sigma`
+            times ``SmoothSettings.sigma_factor``) through the smoother's weights ``w``
+            (:func:`autolabel.smooth.noise_gain`). High where the masks are poor and a
+            label rests on few fits: at a session's ends, beside rejected frames.
     """
 
-    min_iou: float = 0.6
-    max_tip_error_px: float = 8.0
-    max_jump_mm: float = 8.0
-    max_trend_mm: float = 6.0
+    min_iou: float = 0.3
+    max_tip_error_px: float = 12.0
+    max_jump_mm: float = 30.0
+    max_trend_ratio: float = 5.0
+    min_trend_mm: float = 2.0
     trend_half_window: int = 5
+    max_label_sigma_mm: float = 3.5
 
 
 @dataclass(frozen=True)
 class LabelSettings:
-    """Everything that decides the labels (stored in the dataset's metadata)."""
+    """Everything that decides the labels (stored in the dataset's metadata).
+
+    Attributes:
+        chunk: frames per dataset chunk, the unit written (and resumed) at once.
+        context: frames fitted beyond each end of a chunk, so that smoothing and the trend
+            and jump checks are two-sided at chunk edges as everywhere else (at least the
+            largest smoothing half-window). Their fits serve as neighbours only; each
+            chunk is fitted on its own, so a resumed run writes what an uninterrupted one
+            would.
+    """
 
     fit: FitSettings = FitSettings()
     tips: TipSettings = TipSettings()
@@ -91,6 +113,7 @@ class LabelSettings:
     min_mask_area_px: int = 150
     theta_factor: float = 1.1
     chunk: int = 32
+    context: int = 6
 
     def to_json(self) -> dict:
         return _jsonable(dataclasses.asdict(self))
@@ -256,16 +279,15 @@ def render_windows(poses: Pose, mesh: MeshArrays, cameras, views: ViewTargets, s
     return jax.vmap(frame)(poses, views)
 
 
-def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
     """Distance (mm) from each fitted tip ``(N, 3)`` to the nearer of its fitted neighbours.
 
-    ``previous`` is the fitted tip just before the first frame (or ``None``); frames without
-    a fitted neighbour, and unfitted frames, get 0.
+    Frames without a fitted neighbour, and unfitted frames, get 0.
     """
     out = np.zeros(len(tips))
     idx = np.flatnonzero(fitted)
     for k, i in enumerate(idx):
-        before = tips[idx[k - 1]] if k > 0 else previous
+        before = tips[idx[k - 1]] if k > 0 else None
         after = tips[idx[k + 1]] if k + 1 < len(idx) else None
         d = [np.linalg.norm(tips[i] - x) for x in (before, after) if x is not None]
         out[i] = min(d) if d else 0.0
@@ -274,12 +296,11 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray, previous: np.ndarray |
 
 def quality_reasons(
     result: str, finite: bool, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
-    trend_mm: float = float("nan"),
 ) -> list[str]:
     """Why a fit should not be used (empty: accepted), view order (rear, top).
 
-    ``jump_mm`` is :func:`neighbour_jumps`' figure, ``trend_mm``
-    :func:`autolabel.smooth.trend_residuals`' (at ``q.trend_half_window``).
+    ``jump_mm`` is :func:`neighbour_jumps`' figure. The checks of one frame's own fit;
+    :func:`judge_track` adds those that need the whole track.
     """
     reasons = []
     if result not in ("successful", "max_steps_reached", "nonlinear_max_steps_reached"):
@@ -294,9 +315,76 @@ def quality_reasons(
     max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
     if jump_mm > max_jump:
         reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
-    if trend_mm > q.max_trend_mm:  # NaN (too few neighbours) passes
-        reasons.append(f"off trend {trend_mm:.1f} mm > {q.max_trend_mm}")
     return reasons
+
+
+@dataclass(frozen=True)
+class TrackJudgement:
+    """:func:`judge_track`'s verdict on a track of ``N`` consecutive frames.
+
+    Attributes:
+        reasons: per frame, why it is rejected (empty: accepted; unfitted frames: empty).
+        smoothed: ``(N,)`` the frames whose fits passed the fit checks and were smoothed.
+        tips: ``(N, 3)`` labels: the local polynomial of the ``smoothed`` frames, evaluated
+            at every frame (a rejected fit is replaced by what its neighbours predict),
+            each frame's own fit where there are too few neighbours or no smoothing.
+        half_window: the smoothing half-window chosen for the track.
+        label_sigma_mm: ``(N,)`` each label's expected 3D error (NaN where the track's
+            scatter can't be estimated).
+    """
+
+    reasons: list
+    smoothed: np.ndarray
+    tips: np.ndarray
+    half_window: int
+    label_sigma_mm: np.ndarray
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return self.smoothed & np.array([not r for r in self.reasons], bool)
+
+
+def judge_track(
+    tips: np.ndarray, fitted: np.ndarray, results: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
+    quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
+) -> TrackJudgement:
+    """Check each fit, smooth the ones that pass, check each label: pure, over one track.
+
+    Args:
+        tips: ``(N, 3)`` each frame's fitted tip (mm), consecutive frames.
+        fitted: ``(N,)`` frames with a fit (the others are ignored and get no reasons).
+        results: ``N`` solver result names; ``ious``, ``tip_errors_px``: ``(N, 2)`` per view.
+    """
+    tips = np.asarray(tips, np.float64)
+    fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)
+    jumps = neighbour_jumps(tips, fitted)
+    reasons = [
+        quality_reasons(results[i], True, ious[i], tip_errors_px[i], jumps[i], quality, fps)
+        if fitted[i] else [] for i in range(len(tips))
+    ]
+    use = fitted & np.array([not r for r in reasons], bool)
+    # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.
+    for _ in range(len(tips)):
+        trends = trend_residuals(tips, use, quality.trend_half_window)
+        z = trend_residuals(tips, use, quality.trend_half_window, standardize=True)
+        if not np.any(np.isfinite(z)):
+            break
+        limit = quality.max_trend_ratio * float(np.nanmedian(z))
+        over = np.flatnonzero((z > limit) & (trends > quality.min_trend_mm))  # NaN passes
+        if not len(over):
+            break
+        worst = over[np.argmax(z[over])]
+        reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / limit * quality.max_trend_ratio:.1f}× "
+                              f"the track's median)")
+        use[worst] = False
+    h = choose_half_window(tips, use, smooth)
+    labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)
+    sigma = smooth.sigma_factor * noise_sigma(tips, use)
+    label_sigma = np.where(fitted, sigma * np.sqrt(3.0 * noise_gain(use, h, smooth.order, fill=True)), np.nan)
+    for i in np.flatnonzero(use):
+        if label_sigma[i] > quality.max_label_sigma_mm:  # NaN (scatter unknown) passes
+            reasons[i].append(f"label uncertain: expected error {label_sigma[i]:.1f} mm > {quality.max_label_sigma_mm}")
+    return TrackJudgement(reasons, use, labels, h, label_sigma)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -335,11 +423,12 @@ def frame_targets(preps: Sequence[FramePrep], session: Session, mesh_arrays: Mes
 
 def label_chunk(
     session: Session, stems: Sequence[str], masks, mesh: Mesh, mesh_arrays: MeshArrays,
-    settings: LabelSettings, previous_tip: np.ndarray | None,
-) -> tuple[list[dict], dict, np.ndarray | None]:
-    """Rows for one chunk of consecutive frames, refined masks, and the last fitted tip.
+    settings: LabelSettings, own: slice = slice(None),
+) -> tuple[list[dict], dict]:
+    """Rows for the frames ``stems[own]`` of consecutive ``stems``, and their refined masks.
 
-    ``previous_tip`` is the previous chunk's last fitted tip (for the jump check).
+    All of ``stems`` are fitted (as one track, on their own) and judged together; the
+    frames outside ``own`` are the chunk's context (:attr:`LabelSettings.context`).
     """
     fs = settings.fit
     cams = session.rig.stacked(VIEWS)
@@ -353,45 +442,36 @@ def label_chunk(
     t = np.asarray(out.pose.translation, np.float64)
     tip3d = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + t
     loss = np.asarray(out.loss)
-    steps = np.asarray(out.steps)
-    result = np.asarray(out.result)
+    results = [result_name(r) for r in np.asarray(out.result)]
     target = np.asarray(views.mask)
-    q = settings.quality
-    fitted = np.array([not p.reason and bool(np.all(np.isfinite(tip3d[i]))) for i, p in enumerate(preps)])
-    jumps = neighbour_jumps(tip3d, fitted, previous_tip)
-    trends = trend_residuals(tip3d, fitted, q.trend_half_window)
-    reasons_all = {}
-    for i, p in enumerate(preps):
-        if p.reason:
-            continue
-        ious = [iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)]
-        tip_err = np.linalg.norm(tip_proj[i] - p.tips, axis=1)
-        finite = bool(np.all(np.isfinite(tip3d[i])) and np.isfinite(loss[i]))
-        reasons_all[i] = (ious, tip_err, quality_reasons(result_name(result[i]), finite, ious, tip_err, jumps[i], q, session.fps,
-                                                          trends[i]))
-    # Flags judge each frame's own fit; the accepted ones are then smoothed in time.
-    accepted_mask = np.array([i in reasons_all and not reasons_all[i][2] for i in range(len(preps))])
-    R_out, tip_out, _ = smooth_poses(R, tip3d, accepted_mask, settings.smooth)
+    n = len(preps)
+    fitted = np.array([not p.reason and bool(np.all(np.isfinite(tip3d[i])) and np.isfinite(loss[i])) for i, p in enumerate(preps)])
+    ious = np.array([[iou(A[i, j] >= 0.5, target[i, j] >= 0.5) for j in range(2)] for i in range(n)])
+    tip_err = np.linalg.norm(tip_proj - np.stack([p.tips for p in preps]), axis=-1)
+    verdict = judge_track(tip3d, fitted, results, ious, tip_err, settings.quality, settings.smooth, session.fps)
+    R_out = smooth_rotations(R, verdict.smoothed, verdict.half_window, settings.smooth.order, fill=True)
+    R_out = np.where(fitted[:, None, None], R_out, R)
+    accepted = verdict.accepted
+    tip_out = verdict.tips
     t_out = tip_out - np.einsum("nij,j->ni", R_out, np.asarray(mesh.tip, np.float64))
     rows = []
-    for i, p in enumerate(preps):
+    for i in range(n)[own]:
+        p = preps[i]
         base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
                     digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_nan2(p.tips[0]), tip_2d_top=_nan2(p.tips[1])))
             continue
-        ious, tip_err, reasons = reasons_all[i]
-        accepted = not reasons
+        reasons = verdict.reasons[i] if fitted[i] else ["solver: non-finite pose"]
         rows.append(make_row(
             **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=tip_out[i], tip_fit=tip3d[i],
             tip_2d_rear=p.tips[0],
-            tip_2d_top=p.tips[1], iou_rear=ious[0], iou_top=ious[1], loss=float(loss[i]), steps=int(steps[i]),
-            tip_error_2d_rear=float(tip_err[0]), tip_error_2d_top=float(tip_err[1]), accepted=accepted,
-            reason="; ".join(reasons), result=result_name(result[i]),
+            tip_2d_top=p.tips[1], iou_rear=ious[i, 0], iou_top=ious[i, 1], loss=float(loss[i]), steps=int(out.steps[i]),
+            tip_error_2d_rear=float(tip_err[i, 0]), tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(accepted[i]),
+            reason="; ".join(reasons), result=results[i],
         ))
-    refined = {p.stem: p.refined for p in preps if p.refined}
-    last = np.flatnonzero(fitted)
-    return rows, refined, (tip3d[last[-1]] if len(last) else previous_tip)
+    refined = {p.stem: p.refined for p in preps[own] if p.refined}
+    return rows, refined
 
 
 def _nan2(x):
@@ -463,10 +543,11 @@ def label_sessions(
             masks (default :class:`~autolabel.segment.BackgroundSkinSegmenter`).
     """
     t0 = time.perf_counter()
-    if settings.fit.chunk > settings.chunk:
-        # Warm starts never cross a dataset chunk (each is fitted on its own): a longer fit
-        # chunk would only solve padding.
-        settings = dataclasses.replace(settings, fit=dataclasses.replace(settings.fit, chunk=settings.chunk))
+    track = settings.chunk + 2 * settings.context
+    if settings.fit.chunk > track:
+        # Warm starts never cross a fitted track (a chunk and its context, fitted on its
+        # own): a longer fit chunk would only solve padding.
+        settings = dataclasses.replace(settings, fit=dataclasses.replace(settings.fit, chunk=track))
     opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
     names = [s.name for s in opened]
     if len(set(names)) != len(names):
@@ -487,17 +568,19 @@ def label_sessions(
             m = meshes[s.digit]
             ma = MeshArrays.from_mesh(m)
             source = None
-            previous_tip = None
-            for c, start in enumerate(range(0, len(s.stems), settings.chunk)):
-                stems = s.stems[start : start + settings.chunk]
+            n = len(s.stems)
+            for c, start in enumerate(range(0, n, settings.chunk)):
+                end = min(start + settings.chunk, n)
                 if writer.is_done(s.name, c):
                     skipped += 1
                     if bar:
-                        bar.update(len(stems), f"{s.name}: chunk {c} done before")
+                        bar.update(end - start, f"{s.name}: chunk {c} done before")
                     continue
                 source = source or MaskSource(s, segmenter)
+                lo, hi = max(0, start - settings.context), min(n, end + settings.context)
+                stems = s.stems[lo:hi]
                 masks = source.masks(stems)
-                rows, refined, previous_tip = label_chunk(s, stems, masks, m, ma, settings, previous_tip)
+                rows, refined = label_chunk(s, stems, masks, m, ma, settings, slice(start - lo, end - lo))
                 for row in rows:
                     if row["frame"] in refined:
                         for j, v in enumerate(VIEWS):
@@ -506,7 +589,7 @@ def label_sessions(
                 frames += len(rows)
                 accepted += sum(bool(r["accepted"]) for r in rows)
                 if bar:
-                    bar.update(len(stems), f"{s.name}: {accepted}/{frames} accepted")
+                    bar.update(end - start, f"{s.name}: {accepted}/{frames} accepted")
     finally:
         writer.close()
     return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0)

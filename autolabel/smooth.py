@@ -11,9 +11,10 @@ level σ estimated from fourth differences of the track, which a smooth motion b
 ``half_window = 0`` (no smoothing) has risk ``nσ²``, so smoothing is only chosen where it
 is expected to lower the error.
 
-Only frames marked ``ok`` are used and changed; gaps (rejected or missing frames) are
-bridged by fitting on the actual frame offsets, and a frame with too few usable neighbours
-is left as it was.
+Only frames marked ``ok`` are used; gaps (rejected or missing frames) are bridged by
+fitting on the actual frame offsets, and a frame with too few usable neighbours is left as
+it was. Frames not ``ok`` are left as they were, or with ``fill`` given the value their
+neighbours' polynomial predicts.
 """
 
 from __future__ import annotations
@@ -54,17 +55,21 @@ def _weights(offsets: np.ndarray, order: int) -> np.ndarray | None:
     return np.linalg.pinv(X)[0]
 
 
-def smoother_rows(ok: np.ndarray, half_window: int, order: int = 2) -> list[tuple[np.ndarray, np.ndarray] | None]:
+def smoother_rows(
+    ok: np.ndarray, half_window: int, order: int = 2, at: np.ndarray | None = None
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """Per frame ``i``: ``(neighbour indices, weights)`` of the local fit, or None to keep it.
 
-    Neighbours are ``ok`` frames within ``half_window`` of ``i``; frame ``i`` is among them.
+    Neighbours are ``ok`` frames within ``half_window`` of ``i`` (``i`` among them when it is
+    ``ok``). Rows are made for the frames ``at`` (default: the ``ok`` ones); a frame not
+    ``ok`` gets the value its neighbours' local polynomial predicts for it.
     """
     ok = np.asarray(ok, bool)
     n = len(ok)
     rows: list = [None] * n
     if half_window <= 0:
         return rows
-    for i in np.flatnonzero(ok):
+    for i in np.flatnonzero(ok if at is None else at):
         lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
         idx = lo + np.flatnonzero(ok[lo:hi])
         if len(idx) < order + 2:
@@ -123,21 +128,47 @@ def choose_half_window(values: np.ndarray, ok: np.ndarray, settings: SmoothSetti
     return int(settings.half_windows[int(np.nanargmin(risks))]) if np.any(np.isfinite(risks)) else 0
 
 
-def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2) -> np.ndarray:
-    """``values (N, D)`` with every ``ok`` frame replaced by its local polynomial fit."""
+def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False) -> np.ndarray:
+    """``values (N, D)`` with every ``ok`` frame replaced by its local polynomial fit.
+
+    With ``fill``, frames not ``ok`` get the value their ``ok`` neighbours predict too
+    (those without enough neighbours keep theirs).
+    """
     y = np.asarray(values, np.float64)
     out = y.copy()
-    for i, r in enumerate(smoother_rows(ok, half_window, order)):
+    at = np.ones(len(y), bool) if fill else None
+    for i, r in enumerate(smoother_rows(ok, half_window, order, at)):
         if r is not None:
             out[i] = r[1] @ y[r[0]]
     return out
 
 
-def smooth_rotations(rotations: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2) -> np.ndarray:
-    """Rotations ``(N, 3, 3)`` smoothed in the tangent space of each frame's own rotation."""
+def noise_gain(ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False) -> np.ndarray:
+    """``Σ_j w_j²`` per frame ``(N,)``: the factor by which smoothing scales the variance of
+    independent noise (1 where a frame is left as it was).
+
+    ``σ · sqrt(noise_gain)`` is then a smoothed value's standard error per coordinate, for
+    fits whose errors scatter independently with standard deviation ``σ``. ``fill`` as for
+    :func:`smooth_track`.
+    """
+    out = np.ones(len(ok))
+    for i, r in enumerate(smoother_rows(ok, half_window, order, np.ones(len(ok), bool) if fill else None)):
+        if r is not None:
+            out[i] = float(np.sum(r[1] ** 2))
+    return out
+
+
+def smooth_rotations(
+    rotations: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False
+) -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` smoothed in the tangent space of each frame's own rotation.
+
+    ``fill`` as for :func:`smooth_track`.
+    """
     R = np.asarray(rotations, np.float64)
     out = R.copy()
-    rows = [(i, r) for i, r in enumerate(smoother_rows(ok, half_window, order)) if r is not None]
+    at = np.ones(len(R), bool) if fill else None
+    rows = [(i, r) for i, r in enumerate(smoother_rows(ok, half_window, order, at)) if r is not None]
     if not rows:
         return out
     # Every (frame, neighbour) relative rotation through one batched log, one batched exp.
@@ -165,12 +196,17 @@ def smooth_poses(
     return smooth_rotations(rotations, ok, h, settings.order), smooth_track(tips, ok, h, settings.order), h
 
 
-def trend_residuals(values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2) -> np.ndarray:
+def trend_residuals(
+    values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2, standardize: bool = False
+) -> np.ndarray:
     """How far each ``ok`` frame of ``values (N, D)`` lies from its neighbours' local trend, ``(N,)``.
 
     The leave-one-out residual of the local polynomial fit, ``|y_i − ŷ_i| / (1 − w_ii)``:
     the distance from frame ``i`` to the polynomial fitted to the other ``ok`` frames within
     ``half_window``. Fit noise of a frame shows up in full, a smooth motion hardly at all.
+    With ``standardize``, divided by ``sqrt(1 + Σ_{j≠i} w_j² / (1 − w_ii)²)``, the residual's
+    standard deviation for independent noise of unit variance: a one-sided trend at a
+    track's end extrapolates, and scatters more, than one between neighbours.
     NaN where there are too few neighbours (and for frames not ``ok``).
     """
     y = np.asarray(values, np.float64)
@@ -183,4 +219,6 @@ def trend_residuals(values: np.ndarray, ok: np.ndarray, half_window: int = 4, or
         self_w = w[np.flatnonzero(idx == i)[0]]
         if self_w < 1.0 - 1e-9:
             out[i] = float(np.linalg.norm(y[i] - w @ y[idx])) / (1.0 - self_w)
+            if standardize:
+                out[i] /= np.sqrt(1.0 + (np.sum(w**2) - self_w**2) / (1.0 - self_w) ** 2)
     return out

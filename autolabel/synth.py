@@ -319,12 +319,15 @@ class MaskNoise:
         grow_px: the mask is dilated (or eroded, if negative) by up to this many px.
         blobs: spurious blobs added away from the finger, per view.
         holes: small holes punched inside the finger, per view.
+        failures: probability, per frame and view, of a gross segmentation failure at the
+            distal phalanx (:func:`gross_failure`): the outliers that quality flags are for.
     """
 
     boundary_px: float = 1.5
     grow_px: int = 2
     blobs: int = 1
     holes: int = 1
+    failures: float = 0.0
 
 
 def corrupt_mask(mask: np.ndarray, noise: MaskNoise, rng) -> np.ndarray:
@@ -352,6 +355,27 @@ def corrupt_mask(mask: np.ndarray, noise: MaskNoise, rng) -> np.ndarray:
             continue  # keep blobs apart from the finger, as a segmenter's false positives are
         cv2.ellipse(m.view(np.uint8), c, (int(rng.integers(2, 6)), int(rng.integers(2, 5))), float(rng.uniform(0, 180)), 0, 360, 1, -1)
     return m
+
+
+def gross_failure(mask: np.ndarray, distal: np.ndarray, rng) -> np.ndarray:
+    """``mask`` with a bite taken out of the distal phalanx ``distal`` (glare, a shadow) or a
+    disc of false skin merged onto it (a neighbouring finger), each of about its size."""
+    ys, xs = np.nonzero(distal)
+    if not len(xs):
+        return mask
+    r = int(round(rng.uniform(0.6, 1.0) * np.sqrt(len(xs) / np.pi)))
+    m = mask.astype(np.uint8)
+    if rng.random() < 0.5:
+        i = rng.integers(len(xs))
+        cv2.circle(m, (int(xs[i]), int(ys[i])), r, 0, -1)
+    else:
+        edge = distal & ~cv2.erode(distal.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        ey, ex = np.nonzero(edge)
+        i = rng.integers(len(ex))
+        out = np.array([ex[i] - xs.mean(), ey[i] - ys.mean()])
+        c = np.array([ex[i], ey[i]]) + out / max(np.linalg.norm(out), 1e-9) * 0.7 * r
+        cv2.circle(m, (int(c[0]), int(c[1])), r, 1, -1)
+    return m.astype(bool)
 
 
 # ----------------------------------------------------------------------------- sessions
@@ -443,6 +467,8 @@ def make_session(
                 distal[i, j] = draw_mask(cam, parts[:1], R, t)
                 tip_2d[i, j] = project_cv(cam, tip[i][None])[0][0]
             shown = corrupt_mask(full, noise, rng) if noise is not None else full
+            if noise is not None and noise.failures > 0 and parts and rng.random() < noise.failures:
+                shown = gross_failure(shown, distal[i, j], rng)
             _write_png(out / "masks" / v / f"{stem}.png", shown.astype(np.uint8) * 255)
             if rgb:
                 _write_png(out / "views" / v / f"{stem}.png", draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v])

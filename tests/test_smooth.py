@@ -91,3 +91,16 @@ def test_disabled_and_too_short_tracks_pass_through():
     assert h == 0 and np.array_equal(ts, y) and np.array_equal(Rs, R)
     _, _, h = smooth.smooth_poses(R[:3], y[:3], np.ones(3, bool))  # no 4th difference: no σ
     assert h == 0
+
+
+def test_noise_gain_is_the_closed_form_and_predicts_the_smoothed_error():
+    # The 5-point quadratic weights (−3, 12, 17, 12, −3)/35 have Σw² = 595/1225 = 17/35.
+    gain = smooth.noise_gain(np.ones(9, bool), 2, 2)
+    assert gain[4] == pytest.approx(17 / 35, abs=1e-12)
+    np.testing.assert_array_equal(smooth.noise_gain(np.ones(9, bool), 0), np.ones(9))
+    # Monte Carlo: white noise through the smoother has variance σ² · Σw², at the track's
+    # ends (one-sided fits: larger) as in its middle.
+    truth, _ = _track(30)
+    ok = np.ones(30, bool)
+    errs = np.stack([smooth.smooth_track(_track(30, 1.0, seed)[1], ok, 5) - truth for seed in range(400)])
+    np.testing.assert_allclose(np.mean(errs**2, axis=(0, 2)), smooth.noise_gain(ok, 5), rtol=0.12)

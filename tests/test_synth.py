@@ -131,3 +131,20 @@ def test_bad_arguments():
         synth.trajectory("middle", "index", "tap", 3)
     with pytest.raises(ValueError):
         synth.trajectory("left", "index", "wave", 3)
+
+
+def test_gross_failures_bite_or_merge_at_the_distal_phalanx(tmp_path):
+    clean = synth.make_session(tmp_path / "c", "right", "index", "tap", 12, rgb=False)
+    noise = synth.MaskNoise(0.0, 0, 0, 0, failures=0.5)
+    bad = synth.make_session(tmp_path / "b", "right", "index", "tap", 12, noise=noise, rgb=False)
+    import cv2
+    changed = []
+    for s in clean.stems:
+        for v in ("rear", "top"):
+            a = cv2.imread(str(clean.path / "masks" / v / f"{s}.png"), 0) > 0
+            b = cv2.imread(str(bad.path / "masks" / v / f"{s}.png"), 0) > 0
+            changed.append(np.sum(a != b))
+    changed = np.array(changed)
+    # About half the views failed, most by a region the size of a large part of the phalanx.
+    assert 5 <= np.sum(changed > 0) <= 19
+    assert np.median(changed[changed > 0]) > 0.3 * clean.distal_mask.sum(axis=(2, 3)).mean()
