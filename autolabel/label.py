@@ -41,7 +41,7 @@ from .meshes import Mesh, builtin
 from .preprocess import preprocess_session
 from .rasterizer import Pose, Rig, RigError, load_rig, project
 from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
-from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_rotations, smooth_track, trend_residuals
+from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_rotations, smooth_track, trend_deviations
 from .tips import TipSettings, detect_tips
 
 VIEWS = ("rear", "top")
@@ -71,7 +71,7 @@ class QualitySettings:
             a spike, not a fast motion, since a real motion stays near one neighbour.
         max_trend_ratio, min_trend_mm: a fitted tip is an outlier when its distance from
             the quadratic trend of its neighbours within ``trend_half_window`` frames
-            (leave-one-out; :func:`autolabel.smooth.trend_residuals`) exceeds
+            (leave-one-out; :func:`autolabel.smooth.trend_deviations`) exceeds
             ``min_trend_mm`` and, standardized by its expected scatter, ``max_trend_ratio``
             times the track's median. Relative, because fits of noisy masks scatter a few mm
             without being outliers (their labels are what smoothing is for), while on clean
@@ -365,17 +365,16 @@ def judge_track(
     use = fitted & np.array([not r for r in reasons], bool)
     # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.
     for _ in range(len(tips)):
-        trends = trend_residuals(tips, use, quality.trend_half_window)
-        z = trend_residuals(tips, use, quality.trend_half_window, standardize=True)
+        trends, scale = trend_deviations(tips, use, quality.trend_half_window)
+        z = trends / scale
         if not np.any(np.isfinite(z)):
             break
-        limit = quality.max_trend_ratio * float(np.nanmedian(z))
-        over = np.flatnonzero((z > limit) & (trends > quality.min_trend_mm))  # NaN passes
+        median = float(np.nanmedian(z))
+        over = np.flatnonzero((z > quality.max_trend_ratio * median) & (trends > quality.min_trend_mm))  # NaN passes
         if not len(over):
             break
         worst = over[np.argmax(z[over])]
-        reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / limit * quality.max_trend_ratio:.1f}× "
-                              f"the track's median)")
+        reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
         use[worst] = False
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)

@@ -56,20 +56,20 @@ def _weights(offsets: np.ndarray, order: int) -> np.ndarray | None:
 
 
 def smoother_rows(
-    ok: np.ndarray, half_window: int, order: int = 2, at: np.ndarray | None = None
+    ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """Per frame ``i``: ``(neighbour indices, weights)`` of the local fit, or None to keep it.
 
     Neighbours are ``ok`` frames within ``half_window`` of ``i`` (``i`` among them when it is
-    ``ok``). Rows are made for the frames ``at`` (default: the ``ok`` ones); a frame not
-    ``ok`` gets the value its neighbours' local polynomial predicts for it.
+    ``ok``). Rows are made for the ``ok`` frames, and with ``fill`` for the others too: their
+    neighbours' local polynomial evaluated at them.
     """
     ok = np.asarray(ok, bool)
     n = len(ok)
     rows: list = [None] * n
     if half_window <= 0:
         return rows
-    for i in np.flatnonzero(ok if at is None else at):
+    for i in range(n) if fill else np.flatnonzero(ok):
         lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
         idx = lo + np.flatnonzero(ok[lo:hi])
         if len(idx) < order + 2:
@@ -136,8 +136,7 @@ def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: in
     """
     y = np.asarray(values, np.float64)
     out = y.copy()
-    at = np.ones(len(y), bool) if fill else None
-    for i, r in enumerate(smoother_rows(ok, half_window, order, at)):
+    for i, r in enumerate(smoother_rows(ok, half_window, order, fill)):
         if r is not None:
             out[i] = r[1] @ y[r[0]]
     return out
@@ -152,7 +151,7 @@ def noise_gain(ok: np.ndarray, half_window: int, order: int = 2, fill: bool = Fa
     :func:`smooth_track`.
     """
     out = np.ones(len(ok))
-    for i, r in enumerate(smoother_rows(ok, half_window, order, np.ones(len(ok), bool) if fill else None)):
+    for i, r in enumerate(smoother_rows(ok, half_window, order, fill)):
         if r is not None:
             out[i] = float(np.sum(r[1] ** 2))
     return out
@@ -167,8 +166,7 @@ def smooth_rotations(
     """
     R = np.asarray(rotations, np.float64)
     out = R.copy()
-    at = np.ones(len(R), bool) if fill else None
-    rows = [(i, r) for i, r in enumerate(smoother_rows(ok, half_window, order, at)) if r is not None]
+    rows = [(i, r) for i, r in enumerate(smoother_rows(ok, half_window, order, fill)) if r is not None]
     if not rows:
         return out
     # Every (frame, neighbour) relative rotation through one batched log, one batched exp.
@@ -196,29 +194,31 @@ def smooth_poses(
     return smooth_rotations(rotations, ok, h, settings.order), smooth_track(tips, ok, h, settings.order), h
 
 
-def trend_residuals(
-    values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2, standardize: bool = False
-) -> np.ndarray:
-    """How far each ``ok`` frame of ``values (N, D)`` lies from its neighbours' local trend, ``(N,)``.
+def trend_deviations(
+    values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """How far each ``ok`` frame of ``values (N, D)`` lies from its neighbours' local trend.
 
-    The leave-one-out residual of the local polynomial fit, ``|y_i − ŷ_i| / (1 − w_ii)``:
-    the distance from frame ``i`` to the polynomial fitted to the other ``ok`` frames within
-    ``half_window``. Fit noise of a frame shows up in full, a smooth motion hardly at all.
-    With ``standardize``, divided by ``sqrt(1 + Σ_{j≠i} w_j² / (1 − w_ii)²)``, the residual's
-    standard deviation for independent noise of unit variance: a one-sided trend at a
-    track's end extrapolates, and scatters more, than one between neighbours.
-    NaN where there are too few neighbours (and for frames not ``ok``).
+    Returns ``(residual, scale)``, both ``(N,)``. ``residual`` is the leave-one-out residual
+    of the local polynomial fit, ``|y_i − ŷ_i| / (1 − w_ii)``: the distance from frame ``i``
+    to the polynomial fitted to the other ``ok`` frames within ``half_window``. Fit noise of
+    a frame shows up in full, a smooth motion hardly at all. ``scale`` is
+    ``sqrt(1 + Σ_{j≠i} w_j² / (1 − w_ii)²)``, that residual's standard deviation for
+    independent noise of unit variance: a one-sided trend at a track's end extrapolates,
+    and scatters more, than one between neighbours. NaN where there are too few neighbours
+    (and for frames not ``ok``).
     """
     y = np.asarray(values, np.float64)
     ok = np.asarray(ok, bool)
-    out = np.full(len(y), np.nan)
+    residual = np.full(len(y), np.nan)
+    scale = np.full(len(y), np.nan)
     for i, r in enumerate(smoother_rows(ok, half_window, order)):
         if r is None or len(r[0]) < order + 3:
             continue
         idx, w = r
         self_w = w[np.flatnonzero(idx == i)[0]]
         if self_w < 1.0 - 1e-9:
-            out[i] = float(np.linalg.norm(y[i] - w @ y[idx])) / (1.0 - self_w)
-            if standardize:
-                out[i] /= np.sqrt(1.0 + (np.sum(w**2) - self_w**2) / (1.0 - self_w) ** 2)
-    return out
+            residual[i] = float(np.linalg.norm(y[i] - w @ y[idx])) / (1.0 - self_w)
+            scale[i] = np.sqrt(1.0 + (np.sum(w**2) - self_w**2) / (1.0 - self_w) ** 2)
+    return residual, scale
+

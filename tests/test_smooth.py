@@ -104,3 +104,23 @@ def test_noise_gain_is_the_closed_form_and_predicts_the_smoothed_error():
     ok = np.ones(30, bool)
     errs = np.stack([smooth.smooth_track(_track(30, 1.0, seed)[1], ok, 5) - truth for seed in range(400)])
     np.testing.assert_allclose(np.mean(errs**2, axis=(0, 2)), smooth.noise_gain(ok, 5), rtol=0.12)
+
+
+def test_trend_deviations_are_exact_on_quadratics_and_scaled_for_noise():
+    t = np.arange(30, dtype=np.float64)
+    y = np.stack([3 + 0.5 * t - 0.1 * t**2, -2 * t, np.full_like(t, 7.0)], axis=1)
+    ok = np.ones(30, bool)
+    r, _ = smooth.trend_deviations(y, ok, 5)
+    np.testing.assert_allclose(r, 0.0, atol=1e-8)  # a quadratic is its own trend
+    y[12, 1] += 4.0
+    r, _ = smooth.trend_deviations(y, ok, 5)
+    assert r[12] == pytest.approx(4.0, abs=1e-8)  # leave-one-out: the spike in full
+    # White noise of unit variance: residual / scale has unit variance per coordinate, at the
+    # one-sided ends (larger scale) as between neighbours.
+    truth, _ = _track(30)
+    z2 = []
+    for seed in range(300):
+        r, scale = smooth.trend_deviations(_track(30, 1.0, seed)[1], ok, 5)
+        z2.append((r / scale) ** 2)
+    np.testing.assert_allclose(np.mean(z2, axis=0), 3.0, rtol=0.2)
+    assert scale[0] > 1.5 * scale[15]
