@@ -41,7 +41,10 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from .rasterizer import VIEWS, Camera, Rig, load_rig, save_rig
+from .errors import CalibrationError
+from .conventions import VIEWS
+from .rasterizer import Camera
+from .rig import PhoneGeometry, Rig, load_rig, save_rig
 
 __all__ = [
     "CalibrationError", "BoardSpec", "ScreenMarkers", "Thresholds", "IntrinsicsSettings",
@@ -55,12 +58,12 @@ __all__ = [
 #: An image as an array (gray, RGB or RGBA) or the path of an image file.
 ImageLike = Union[np.ndarray, str, os.PathLike]
 
+#: The default phone whose screen shows the markers: the paper's (a Pixel 3).
+_PHONE = PhoneGeometry()
 BOARD_FILE = "charuco_board.png"
 SCREEN_FILE = "screen_markers.png"
 
 
-class CalibrationError(ValueError):
-    """A calibration that was refused; the message names the view, the file and why."""
 
 
 # --------------------------------------------------------------------------- specs
@@ -147,9 +150,9 @@ class ScreenMarkers:
         OpenCV predefined dictionary name.
     """
 
-    screen_px: tuple[int, int] = (1080, 2400)
-    screen_mm: tuple[float, float] = (67.0, 149.0)
-    top_left_mm: tuple[float, float] = (-33.5, -8.0)
+    screen_px: tuple[int, int] = _PHONE.screen_size_px
+    screen_mm: tuple[float, float] = _PHONE.screen_size_mm
+    top_left_mm: tuple[float, float] = tuple(_PHONE.screen_corners_mm[0, :2].tolist())
     grid: tuple[int, int] = (3, 4)
     marker_px: int = 240
     first_id: int = 20
@@ -176,12 +179,20 @@ class ScreenMarkers:
                 "(a white border of one marker bit on each side)"
             )
 
+    @staticmethod
+    def from_phone(phone: PhoneGeometry, **kwargs) -> ScreenMarkers:
+        """Markers on the screen of ``phone`` (size and position from it; the rest from ``kwargs``)."""
+        return ScreenMarkers(screen_px=phone.screen_size_px, screen_mm=phone.screen_size_mm,
+                             top_left_mm=tuple(phone.screen_corners_mm[0, :2].tolist()), **kwargs)
+
     @property
     def n_markers(self) -> int:
+        """Markers in the grid."""
         return self.grid[0] * self.grid[1]
 
     @property
     def marker_ids(self) -> range:
+        """Their ids, row by row."""
         return range(self.first_id, self.first_id + self.n_markers)
 
     @property

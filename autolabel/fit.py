@@ -33,7 +33,8 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .losses import LossSettings, MeshArrays, ViewTargets, residuals, total_loss
+from .losses import LossSettings, ViewTargets, residuals, total_loss
+from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, so3_exp
 
 SOLVERS = ("lm", "gn", "bfgs", "gd")

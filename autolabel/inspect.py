@@ -55,8 +55,12 @@ from matplotlib.figure import Figure
 from .datasets import DatasetError, dataset_root, load, metadata, safe_name
 from .datasets._reader import read_mask, read_view_image, view_image_path
 from .meshes import Mesh, builtin
-from .rasterizer import Camera, Rig, SilhouetteSettings, load_rig, project, render_silhouette, rig_from_json
-from .synth import FRONT_CAMERA_MM, PHONE_SIZE_MM, SCREEN_SIZE_MM, SCREEN_TOP_MM, TOP_MIRROR_Z_MM
+from .rasterizer import Camera, SilhouetteSettings, project, render_silhouette
+from .rig import PhoneGeometry, Rig, load_rig, rig_from_json
+
+_PHONE = PhoneGeometry()
+PHONE_SIZE_MM, SCREEN_SIZE_MM, SCREEN_TOP_MM = _PHONE.body_mm, _PHONE.screen_size_mm, 9.5
+FRONT_CAMERA_MM, TOP_MIRROR_Z_MM = _PHONE.front_camera_mm, _PHONE.top_mirror_z_mm
 
 VIEWS = ("rear", "top")
 
@@ -670,7 +674,7 @@ def frame_problem(session, stem: str, settings=None, mesh: Mesh | None = None, m
     Raises ValueError when the frame cannot be fitted (the front end's reason).
     """
     from .label import LabelSettings, MaskSource, Session, frame_targets, open_session, prepare_frame
-    from .losses import MeshArrays
+    from .meshes import MeshArrays
 
     session = session if isinstance(session, Session) else open_session(session)
     settings = settings or LabelSettings()

@@ -23,6 +23,8 @@ from typing import Iterable
 import cv2
 import numpy as np
 
+from .errors import ImageReadError
+
 #: Still-image suffixes accepted as frames, views and masks (lower case).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Video suffixes accepted as a session's ``frames/`` (decoded by imageio's ffmpeg plugin).
@@ -32,8 +34,6 @@ VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 PNG_COMPRESSION = 1
 
 
-class ImageReadError(ValueError):
-    """A file that exists but cannot be decoded as an image; the message names the file."""
 
 
 def list_images(folder: str | os.PathLike) -> dict[str, Path]:

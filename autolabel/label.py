@@ -36,12 +36,21 @@ from . import __version__
 from .datasets import DatasetError, DatasetWriter, make_row, mesh_metadata
 from .fit import FitSettings, FrameTargets, fit_sequence, geometric_init, result_name, stack
 from .io import list_images, read_rgb
-from .losses import MeshArrays, ViewTargets, prepare_view, render_view
-from .meshes import Mesh, builtin
+from .losses import ViewTargets, prepare_view, render_view
+from .meshes import Mesh, MeshArrays, builtin
 from .preprocess import preprocess_session
-from .rasterizer import Pose, Rig, RigError, load_rig, project
+from .rasterizer import Pose
+from .rig import Rig, load_rig
 from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
-from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_rotations, smooth_track, trend_deviations
+from .smooth import (
+    SmoothSettings,
+    choose_half_window,
+    noise_gain,
+    noise_sigma,
+    smooth_rotations,
+    smooth_track,
+    trend_deviations,
+)
 from .tips import TipSettings, detect_tips
 
 VIEWS = ("rear", "top")

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, project, soft_silhouette
 
 
@@ -239,21 +240,6 @@ def prepare_view(
         constant=jnp.asarray(outside_sil + outside_dist, jnp.float32),
         image_size=(W, H),
     )
-
-
-class MeshArrays(eqx.Module):
-    """A mesh as device arrays: vertices ``(V, 3)`` mm, faces ``(F, 3)``, tip ``(3,)``."""
-
-    vertices: Float[Array, "V 3"]
-    faces: Array
-    tip: Float[Array, "3"]
-
-    @staticmethod
-    def from_mesh(mesh) -> "MeshArrays":
-        return MeshArrays(
-            jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(mesh.faces, jnp.int32),
-            jnp.asarray(mesh.tip, jnp.float32),
-        )
 
 
 def render_view(

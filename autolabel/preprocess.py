@@ -45,8 +45,9 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
+from .errors import PreprocessError
 from .io import VIDEO_SUFFIXES, ImageReadError, image_size, list_images, read_rgb, write_png
-from .rasterizer import Rig, load_rig
+from .rig import Rig, load_rig
 
 FRAMES_DIR = "frames"
 VIEWS_DIR = "views"
@@ -58,8 +59,6 @@ _MIN_AREA_PX2 = 1.0
 _MIN_SIN_ANGLE = 1e-3
 
 
-class PreprocessError(ValueError):
-    """Preprocessing cannot start (bad ROI, missing frames); names the file and view at fault."""
 
 
 class FrameError(UserWarning):

@@ -26,6 +26,7 @@ from typing import Mapping, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 
+from .errors import MaskError
 from .io import ImageReadError, list_images, read_mask
 
 MASKS_DIR = "masks"
@@ -36,8 +37,6 @@ MASKS_NPZ = "masks.npz"
 MIN_FINGER_AREA_PX = 50
 
 
-class MaskError(ValueError):
-    """An external mask that cannot be used; the message names the file and the sizes."""
 
 
 class MaskWarning(UserWarning):

@@ -27,16 +27,16 @@ import cv2
 import numpy as np
 import trimesh
 
-from . import meshes as _meshes
-from .meshes._mesh import Mesh
-from .rasterizer import Camera, Rig, save_rig
+from .conventions import VIEWS
+from .geometry import depth_of, project_points
+from .io import write_png
+from .meshes import Mesh, builtin
+from .rasterizer import Camera
+from .rig import PhoneGeometry, Rig, save_rig
 
 FPS = 30
-PHONE_SIZE_MM = (68.2, 145.6)  # Pixel 3 body, width × height
-SCREEN_SIZE_MM = (62.5, 125.0)  # 5.5" at 2:1
-SCREEN_TOP_MM = 9.5  # top bezel: the screen spans y ∈ [−9.5, −134.5]
-FRONT_CAMERA_MM = (-20.0, -4.0, 0.0)  # upper left, seen from the front
-TOP_MIRROR_Z_MM = 78.0
+#: The paper's phone (a Pixel 3), whose screen and front camera the synthetic rig is built around.
+PHONE = PhoneGeometry()
 
 
 # ----------------------------------------------------------------------------- the rig
@@ -61,8 +61,8 @@ def paper_rig(view_size: int = 256) -> Rig:
     """The virtual cameras of the paper's two-mirror mount, for ``view_size``² views."""
     s = view_size / 256.0
     c = (view_size - 1) / 2.0
-    cam_top = np.array(FRONT_CAMERA_MM) * [1, 1, -1] + [0, 0, 2 * TOP_MIRROR_Z_MM]
-    R_top, t_top = look_at(cam_top, (0.0, -72.0, 0.0), down_hint=(0, -1, 0))
+    cam_top = np.array(PHONE.front_camera_mm) * [1, 1, -1] + [0, 0, 2 * PHONE.top_mirror_z_mm]
+    R_top, t_top = look_at(cam_top, PHONE.screen_centre_mm, down_hint=(0, -1, 0))
     R_rear, t_rear = look_at((-20.0, 22.0, 30.0), (0.0, -75.0, 8.0), down_hint=(0, 0, -1))
     cams = {}
     for name, R, t, f in (("rear", R_rear, t_rear, 170.0), ("top", R_top, t_top, 250.0)):
@@ -71,7 +71,7 @@ def paper_rig(view_size: int = 256) -> Rig:
             K.astype(np.float32), np.zeros(5, np.float32), R.astype(np.float32),
             t.astype(np.float32), (view_size, view_size),
         )
-    return Rig(cams, {"rear": None, "top": None})
+    return Rig(cams, {"rear": None, "top": None}, PHONE)
 
 
 # ----------------------------------------------------------------------------- the finger
@@ -184,7 +184,7 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
         x0 = 0.0
     # Tip positions over the screen.
     cx = x0 + 12.0 * np.sin(2 * np.pi * k / rng.uniform(70, 110) + rng.uniform(0, 6))
-    cy = -72.0 + 24.0 * np.sin(2 * np.pi * k / rng.uniform(90, 140) + rng.uniform(0, 6))
+    cy = PHONE.screen_centre_mm[1] + 24.0 * np.sin(2 * np.pi * k / rng.uniform(90, 140) + rng.uniform(0, 6))
     if motion == "tap":
         phase = (k % 24) / 24.0
         z = 4.0 + 16.0 * np.clip(np.abs(np.cos(np.pi * phase)) * 1.3 - 0.3, 0.0, None)
@@ -192,7 +192,7 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
         hold = k // 24 + np.clip((phase - 0.7) / 0.3, 0.0, 1.0)
         hold = np.floor(hold) + 0.5 - 0.5 * np.cos(np.pi * (hold - np.floor(hold)))
         cx = x0 + 12.0 * np.sin(1.7 * hold)
-        cy = -72.0 + 22.0 * np.cos(1.1 * hold)
+        cy = PHONE.screen_centre_mm[1] + 22.0 * np.cos(1.1 * hold)
     elif motion == "hover":
         z = 18.0 + 8.0 * np.sin(2 * np.pi * k / 80.0)
     elif motion == "drag":
@@ -214,16 +214,8 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
 
 
 def project_cv(camera: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels and depths of world points through ``cv2.projectPoints`` (independent path)."""
-    R = np.asarray(camera.R, np.float64)
-    t = np.asarray(camera.t, np.float64)
-    rvec, _ = cv2.Rodrigues(R)
-    uv, _ = cv2.projectPoints(
-        np.asarray(points, np.float64).reshape(-1, 1, 3), rvec, t,
-        np.asarray(camera.K, np.float64), np.asarray(camera.dist, np.float64),
-    )
-    depth = (np.asarray(points, np.float64) @ R.T + t)[:, 2]
-    return uv.reshape(-1, 2), depth
+    """Pixels ``(n, 2)`` and depths ``(n,)`` of world points, through OpenCV (not our renderer)."""
+    return project_points(camera, points), depth_of(camera, np.asarray(points, np.float64).reshape(-1, 3))
 
 
 _SHIFT = 4  # fixed-point bits for sub-pixel polygon fill
@@ -254,13 +246,9 @@ def background(camera: Camera, seed: int) -> np.ndarray:
     noise = cv2.resize(rng.uniform(0, 1, (h // 8, w // 8, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
     img = (70 + 60 * noise).astype(np.float32)
     img[..., 0] *= 0.8  # a warm, brownish surround
-    pw, ph = PHONE_SIZE_MM
-    sw, sh = SCREEN_SIZE_MM
-    for (x0, x1, y0, y1), colour in (
-        ((-pw / 2, pw / 2, 0.0, -ph), (40, 40, 45)),
-        ((-sw / 2, sw / 2, -SCREEN_TOP_MM, -SCREEN_TOP_MM - sh), (25, 60, 110)),
-    ):
-        corners = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
+    pw, ph = PHONE.body_mm
+    body = np.array([[-pw / 2, 0, 0], [pw / 2, 0, 0], [pw / 2, -ph, 0], [-pw / 2, -ph, 0]], float)
+    for corners, colour in ((body, (40, 40, 45)), (PHONE.screen_corners_mm, (25, 60, 110))):
         uv, depth = project_cv(camera, corners)
         if np.all(depth > 1):
             cv2.fillConvexPoly(img, np.round(uv * 16).astype(np.int32), colour, cv2.LINE_AA, 4)
@@ -400,15 +388,6 @@ class SessionTruth:
     distal_mask: np.ndarray = field(repr=False)  # (N, 2, H, W) bool
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"{path}: could not write image")
-    os.replace(tmp, path)
-
-
 def make_session(
     out_dir: str | os.PathLike,
     hand: str = "right",
@@ -430,10 +409,10 @@ def make_session(
     """
     out = Path(out_dir)
     rig = paper_rig(view_size)
-    mesh = mesh if mesh is not None else _meshes.builtin(digit)
+    mesh = mesh if mesh is not None else builtin(digit)
     rng = np.random.default_rng(seed + 1000)
     states = trajectory(hand, digit, motion, n_frames, seed)
-    views = ("rear", "top")
+    views = VIEWS
     for sub in ("masks", "views") if rgb else ("masks",):
         for v in views:
             (out / sub / v).mkdir(parents=True, exist_ok=True)
@@ -469,9 +448,9 @@ def make_session(
             shown = corrupt_mask(full, noise, rng) if noise is not None else full
             if noise is not None and noise.failures > 0 and parts and rng.random() < noise.failures:
                 shown = gross_failure(shown, distal[i, j], rng)
-            _write_png(out / "masks" / v / f"{stem}.png", shown.astype(np.uint8) * 255)
+            write_png(out / "masks" / v / f"{stem}.png", shown.astype(np.uint8) * 255)
             if rgb:
-                _write_png(out / "views" / v / f"{stem}.png", draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v])
+                write_png(out / "views" / v / f"{stem}.png", draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v])
     np.savez_compressed(
         out / "truth.npz", stems=np.array(stems), rotation=rot, translation=trans, tip=tip,
         tip_2d=tip_2d, present=present, distal_mask=distal, hand=hand, digit=digit,

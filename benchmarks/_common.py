@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from autolabel import fit, losses, tips
-from autolabel.rasterizer import Rig, load_rig
+from autolabel.rig import Rig, load_rig
 
 VIEWS = ("rear", "top")
 DEFAULT_AXIS = np.array([0.0, 1.0, 0.0])  # fingers point up the screen when the views say nothing

@@ -30,9 +30,10 @@ import numpy as np
 
 from autolabel.meshes import builtin
 from autolabel.rasterizer import (
-    Camera, Pose, Rig, SilhouetteSettings, project, soft_silhouette, soft_silhouette_reference,
-    tile_overflow, window_origin,
+    Camera, Pose, SilhouetteSettings, project, soft_silhouette, soft_silhouette_reference, window_origin,
 )
+from autolabel.rasterizer._silhouette import tile_overflow
+from autolabel.rig import Rig
 
 TARGET_MS = 2.0  # two-view Jacobian of one frame, amortised over the batch
 

@@ -36,7 +36,7 @@ from autolabel.calibrate import (
     marker_corners_phone,
     screen_marker_image,
 )
-from autolabel.rasterizer import load_rig
+from autolabel.rig import load_rig
 
 SIZE = (256, 256)  # view (w, h) px
 SS = 4  # supersampling factor of the renderer

@@ -24,7 +24,7 @@ import pytest
 
 from autolabel import synth
 from autolabel.datasets import load, read_table
-from autolabel.rasterizer import load_rig
+from autolabel.rig import load_rig
 
 REPO = Path(__file__).resolve().parents[1]
 # The same cache directory as conftest.py ("" there: the CLI's own default).

@@ -23,7 +23,7 @@ import pytest
 
 from autolabel import fit, losses, synth, tips
 from autolabel.meshes import builtin
-from autolabel.rasterizer import load_rig
+from autolabel.rig import load_rig
 
 VIEWS = ("rear", "top")
 SETTINGS = fit.FitSettings(chunk=8)

@@ -199,9 +199,9 @@ def test_mirrors_and_frusta_of_the_paper_rig():
     rig = synth.paper_rig()
     planes = mirror_planes(rig)
     top = planes["top"]
-    assert abs(top["point"][2] - synth.TOP_MIRROR_Z_MM) < 1e-3 and top["angle_deg"] < 1e-3
+    assert abs(top["point"][2] - synth.PHONE.top_mirror_z_mm) < 1e-3 and top["angle_deg"] < 1e-3
     # Reflecting the front camera in each mirror gives the virtual camera.
-    c = np.array(synth.FRONT_CAMERA_MM)
+    c = np.array(synth.PHONE.front_camera_mm)
     for v in VIEWS:
         p, n = planes[v]["point"], planes[v]["normal"]
         reflected = c - 2 * ((c - p) @ n) * n

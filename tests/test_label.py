@@ -26,7 +26,7 @@ from autolabel.fit import FitSettings
 from autolabel.label import LabelSettings, SessionError, label_sessions, open_session
 from autolabel.meshes import builtin
 from autolabel.preprocess import roi_is_mirrored, view_homography
-from autolabel.rasterizer import RigError
+from autolabel.errors import RigError
 from autolabel.segment import MaskError
 
 # Chunks of 4 frames; the fit's own chunk capped to the same length (a warm start never

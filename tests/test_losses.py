@@ -20,7 +20,8 @@ import pytest
 from autolabel import losses, synth
 from autolabel.fit import stack
 from autolabel.meshes import builtin
-from autolabel.rasterizer import Pose, SilhouetteSettings, load_rig, so3_log, soft_silhouette_reference
+from autolabel.rasterizer import Pose, SilhouetteSettings, so3_log, soft_silhouette_reference
+from autolabel.rig import load_rig
 
 VIEWS = ("rear", "top")
 FRAME = 2

@@ -11,18 +11,10 @@ import pytest
 import scipy.sparse
 import trimesh
 
-from autolabel.meshes import (
-    MANO_TIPS,
-    Mesh,
-    MeshError,
-    builtin,
-    load_mano,
-    load_mesh,
-)
+from autolabel.conventions import DIGITS
+from autolabel.meshes import Mesh, MeshError, builtin, load_mano, load_mesh
 from autolabel.meshes._builtin import _unit_mesh
-from autolabel.meshes._mano import nail_direction_by_flatness
-
-DIGITS = ("thumb", "index")
+from autolabel.meshes._mano import MANO_TIPS, nail_direction_by_flatness
 # Anatomical ranges (mm) of the distal phalanx with its soft tissue: (length, width).
 RANGES = {"thumb": ((22.0, 25.0), (18.0, 20.0)), "index": ((18.0, 21.0), (15.0, 17.0))}
 

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from autolabel.rasterizer import Pose, hat, matrix_to_quaternion, so3_exp, so3_log
+from autolabel.rasterizer import Pose, so3_exp, so3_log
+from autolabel.rasterizer._pose import hat, matrix_to_quaternion
 
 # The three generators of so(3): d exp(w)/dw_k at w = 0.
 GENERATORS = np.array([

@@ -28,7 +28,7 @@ from autolabel.preprocess import (
     view_homography,
     warp_view,
 )
-from autolabel.rasterizer import RigError
+from autolabel.errors import RigError
 
 
 def write_rig(path, rois: dict, size=(64, 48)):

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from autolabel.rasterizer import SCHEMA, Rig, RigError, load_rig, project, rig_from_json, save_rig
+from autolabel.rasterizer import project
+from autolabel.rig import SCHEMA, Rig, RigError, load_rig, rig_from_json, save_rig
 
 from conftest import EYE_MM, TARGET_MM, make_spec
 

@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from autolabel.rasterizer import (
-    Pose, Rig, SilhouetteSettings, project, render_silhouette, soft_silhouette,
-    soft_silhouette_reference, tile_overflow, window_origin,
+    Pose, SilhouetteSettings, project, render_silhouette, soft_silhouette, soft_silhouette_reference, window_origin,
 )
+from autolabel.rasterizer._silhouette import tile_overflow
+from autolabel.rig import Rig
 
 from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
 

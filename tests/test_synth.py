@@ -10,7 +10,7 @@ import pytest
 
 from autolabel import synth
 from autolabel.meshes import builtin
-from autolabel.rasterizer import load_rig
+from autolabel.rig import load_rig
 
 COMBOS = [("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb")]
 N = 6
@@ -47,7 +47,7 @@ def test_top_camera_is_the_front_camera_mirrored_78mm_up():
     rig = synth.paper_rig()
     c = camera_centre(rig["top"])
     assert c[2] == pytest.approx(2 * 78.0, abs=1e-3)  # 156 mm above the screen
-    np.testing.assert_allclose(c[:2], np.array(synth.FRONT_CAMERA_MM[:2]), atol=1e-3)
+    np.testing.assert_allclose(c[:2], np.array(synth.PHONE.front_camera_mm[:2]), atol=1e-3)
     # It looks down at the screen: its optical axis has a large −z component.
     assert np.asarray(rig["top"].R, np.float64)[2, 2] < -0.9
     # The rear camera sits above the phone's top edge, above the screen plane.

@@ -25,7 +25,7 @@ import pytest
 
 from autolabel import synth, tips
 from autolabel.meshes import builtin
-from autolabel.rasterizer import load_rig
+from autolabel.rig import load_rig
 
 COMBOS = [("left", "thumb"), ("right", "thumb"), ("left", "index"), ("right", "index")]
 VIEWS = ("rear", "top")

@@ -24,12 +24,32 @@ Example
 from ._export import IMAGE_COLUMNS, export_npz, export_parquet
 from ._mixup import mixup, mixup_pairs
 from ._reader import (
-    dataset_root, iter_batches, label_to_class, load, metadata, part_files, raw_metadata,
-    read_table, table_to_arrays,
+    dataset_root,
+    iter_batches,
+    label_to_class,
+    load,
+    metadata,
+    part_files,
+    raw_metadata,
+    read_table,
+    table_to_arrays,
 )
 from ._schema import (
-    CLASS_NAMES, COLUMNS, DIGITS, FORMAT, HANDS, IMAGE_STRUCT, NO_FINGER, SCHEMA, VIEWS,
-    DatasetError, decode_metadata, encode_metadata, make_row, mesh_metadata, rows_to_table,
+    CLASS_NAMES,
+    COLUMNS,
+    DIGITS,
+    FORMAT,
+    HANDS,
+    IMAGE_STRUCT,
+    NO_FINGER,
+    SCHEMA,
+    VIEWS,
+    DatasetError,
+    decode_metadata,
+    encode_metadata,
+    make_row,
+    mesh_metadata,
+    rows_to_table,
     settings_fingerprint,
 )
 from ._writer import MANIFEST, MASKS_DIR, DatasetWriter, part_name, safe_name

@@ -19,8 +19,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ._reader import (
-    ImageSizes, dataset_root, load_views, mask_file, png_size, raw_metadata, read_table,
-    table_to_arrays, view_image_path,
+    ImageSizes,
+    dataset_root,
+    load_views,
+    mask_file,
+    png_size,
+    raw_metadata,
+    read_table,
+    table_to_arrays,
+    view_image_path,
 )
 from ._schema import CLASS_NAMES, IMAGE_STRUCT, VIEWS, DatasetError, decode_metadata
 from ._writer import _tmp_path

@@ -20,6 +20,8 @@ import pyarrow as pa
 
 from autolabel import __version__
 
+from ..errors import DatasetError
+
 VIEWS = ("rear", "top")
 HANDS = ("left", "right")
 DIGITS = ("thumb", "index")
@@ -31,8 +33,6 @@ FORMAT = "autolabel.dataset/1"
 IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 
-class DatasetError(ValueError):
-    """A dataset that cannot be written or read as asked; the message names the path or row."""
 
 
 def _vec(n: int, **meta: str) -> tuple[pa.DataType, dict]:

@@ -40,8 +40,14 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ._schema import (
-    FORMAT, VIEWS, DatasetError, canonical_json, decode_metadata, encode_metadata,
-    rows_to_table, settings_fingerprint,
+    FORMAT,
+    VIEWS,
+    DatasetError,
+    canonical_json,
+    decode_metadata,
+    encode_metadata,
+    rows_to_table,
+    settings_fingerprint,
 )
 
 MANIFEST = "_manifest.json"

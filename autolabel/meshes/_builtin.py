@@ -23,9 +23,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..conventions import DIGITS
 from ._mesh import Mesh
 
-DIGITS = ("thumb", "index")
 # Faces of a built-in mesh (the design asks for 250-450). The low end: the tiled rasterizer
 # gives each 8 x 8 px tile a fixed face budget, and a tile sees every face within ~9.4 px of
 # its centre, through all depth layers; at ~2 px/mm that budget is the tight constraint.

@@ -12,11 +12,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ..errors import MeshError
 from ._mesh import Mesh
-
-
-class MeshError(ValueError):
-    """A mesh file that cannot serve as a phalanx mesh; the message names the file."""
 
 
 def boundary_edge_counts(faces: np.ndarray) -> tuple[int, int]:

@@ -12,6 +12,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+__all__ = ["Z_NEAR_MM", "Camera", "distort", "project", "world_to_camera"]
+
 #: Depths below this (mm) are clamped before the perspective divide, so that a point on or
 #: behind the camera plane projects to a large but finite pixel position.
 Z_NEAR_MM = 1e-3

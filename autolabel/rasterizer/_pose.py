@@ -1,9 +1,15 @@
-"""SO(3) and 6-DoF poses as rotation vectors plus translations.
+"""SO(3) in rotation vectors, and rigid poses.
 
-Convention: a rotation vector ``w`` (radians) is ``angle * axis``; ``so3_exp(w)`` is the
-rotation matrix ``exp([w]_x)``. A :class:`Pose` maps mesh-frame points to the phone frame,
-``X = R(w) @ x + t``. Both maps are finite and differentiable at zero rotation (Taylor
-branches selected with the double-``where`` trick, so no NaN reaches a gradient).
+Conventions, stated once: a rotation vector ``w`` (radians) is ``angle · axis``;
+``so3_exp(w)`` is the rotation matrix ``exp([w]×)`` and ``so3_log`` its inverse, with the
+angle in ``[0, π]``. Both are finite and differentiable at zero rotation (Taylor branches
+selected with the double-``where`` trick, so no NaN reaches a gradient). A :class:`Pose`
+maps mesh-frame points to the phone frame, ``X = R(w) x + t``.
+
+Poses compose as rigid motions (SE(3)). Their tangent coordinates, used by
+:meth:`Pose.exp`, :meth:`Pose.log` and :meth:`Pose.retract`, are the *decoupled*
+``(ω, t)`` of SO(3) × R³ rather than SE(3)'s twist: rotation and translation stay separate
+unknowns, in radians and millimetres, which is how the fit wants them.
 """
 
 from __future__ import annotations
@@ -12,11 +18,13 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+__all__ = ["Pose", "hat", "matrix_to_quaternion", "so3_exp", "so3_log"]
+
 _SMALL = 1e-6  # squared angle below which the Taylor series is used
 
 
 def hat(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
-    """The skew matrix ``[w]_x`` such that ``[w]_x v = w × v``."""
+    """The skew matrix ``[w]×`` such that ``[w]× v = w × v``."""
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack(
@@ -25,7 +33,7 @@ def hat(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
 
 
 def so3_exp(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
-    """Rodrigues' formula ``I + A [w] + B [w]^2`` with series near zero."""
+    """Rotation matrices of rotation vectors: Rodrigues' ``I + A [w]× + B [w]×²``, series near 0."""
     theta2 = jnp.sum(w * w, axis=-1)
     small = theta2 < _SMALL
     t2 = jnp.where(small, 1.0, theta2)
@@ -38,15 +46,16 @@ def so3_exp(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
 
 
 def matrix_to_quaternion(R: Float[Array, "*b 3 3"]) -> Float[Array, "*b 4"]:
-    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0``, by Shepperd's branch choice."""
+    """Unit quaternions ``(w, x, y, z)`` with ``w >= 0``, by Shepperd's branch choice."""
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
+    r21, r12, r02, r20, r10, r01 = R[..., 2, 1], R[..., 1, 2], R[..., 0, 2], R[..., 2, 0], R[..., 1, 0], R[..., 0, 1]
     cands = jnp.stack(
         [
-            jnp.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
-            jnp.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
-            jnp.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
-            jnp.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
+            jnp.stack([1 + tr, r21 - r12, r02 - r20, r10 - r01], -1),
+            jnp.stack([r21 - r12, 1 + m00 - m11 - m22, r01 + r10, r02 + r20], -1),
+            jnp.stack([r02 - r20, r01 + r10, 1 - m00 + m11 - m22, r12 + r21], -1),
+            jnp.stack([r10 - r01, r02 + r20, r12 + r21, 1 - m00 - m11 + m22], -1),
         ],
         -2,
     )
@@ -58,7 +67,7 @@ def matrix_to_quaternion(R: Float[Array, "*b 3 3"]) -> Float[Array, "*b 4"]:
 
 
 def so3_log(R: Float[Array, "*b 3 3"]) -> Float[Array, "*b 3"]:
-    """Rotation vector of ``R``, angle in ``[0, π]``; stable at zero and near π."""
+    """Rotation vectors of rotation matrices, angle in ``[0, π]``; stable at zero and near π."""
     q = matrix_to_quaternion(R)
     w, v = q[..., 0], q[..., 1:]
     n2 = jnp.sum(v * v, axis=-1)
@@ -71,34 +80,75 @@ def so3_log(R: Float[Array, "*b 3 3"]) -> Float[Array, "*b 3"]:
 
 
 class Pose(eqx.Module):
-    """A rigid transform mesh frame → phone frame: ``X = so3_exp(rotvec) @ x + translation``.
+    """A rigid transform, mesh frame → phone frame: ``X = so3_exp(rotvec) @ x + translation``.
 
-    Fields may carry leading batch axes; everything broadcasts over them.
+    Fields may carry leading batch axes ``*b``; every method broadcasts over them.
+
+    Examples
+    --------
+    >>> a = Pose(jnp.array([0.0, 0.0, jnp.pi / 2]), jnp.array([1.0, 0.0, 0.0]))
+    >>> a.apply(jnp.array([1.0, 0.0, 0.0])).round(6).tolist()
+    [1.0, 1.0, 0.0]
+    >>> (a @ a.inverse()).apply(jnp.array([2.0, 3.0, 4.0])).round(5).tolist()
+    [2.0, 3.0, 4.0]
     """
 
     rotvec: Float[Array, "*b 3"]
     translation: Float[Array, "*b 3"]
 
     @staticmethod
-    def identity() -> "Pose":
+    def identity() -> Pose:
+        """The identity pose (float32)."""
         return Pose(jnp.zeros(3, jnp.float32), jnp.zeros(3, jnp.float32))
 
     @staticmethod
-    def from_matrix(R: Float[Array, "*b 3 3"], t: Float[Array, "*b 3"]) -> "Pose":
+    def from_matrix(R: Float[Array, "*b 3 3"], t: Float[Array, "*b 3"]) -> Pose:
+        """The pose of rotation matrices ``R`` and translations ``t`` (mm)."""
         return Pose(so3_log(jnp.asarray(R)), jnp.asarray(t))
+
+    @staticmethod
+    def exp(tangent: Float[Array, "*b 6"]) -> Pose:
+        """The pose of tangent coordinates ``(ω, t)``: rotation ``so3_exp(ω)``, translation ``t``."""
+        return Pose(tangent[..., :3], tangent[..., 3:])
+
+    def log(self) -> Float[Array, "*b 6"]:
+        """Tangent coordinates ``(ω, t)``, the inverse of :meth:`exp`."""
+        return jnp.concatenate([self.rotvec, self.translation], axis=-1)
 
     @property
     def rotation(self) -> Float[Array, "*b 3 3"]:
+        """The rotation matrices ``(*b, 3, 3)``."""
         return so3_exp(self.rotvec)
 
-    def apply(self, points: Float[Array, "*n 3"]) -> Float[Array, "*n 3"]:
-        """Map mesh-frame points ``(N, 3)`` into the phone frame."""
-        return points @ jnp.swapaxes(self.rotation, -1, -2) + self.translation[..., None, :]
+    def apply(self, points: Float[Array, "*n 3"]) -> Float[Array, "*bn 3"]:
+        """Map mesh-frame points into the phone frame.
 
-    def retract(self, delta: Float[Array, "6"], pivot: Float[Array, "3"] | None = None) -> "Pose":
-        """The pose moved by a tangent ``delta = (dw, dt)``.
+        A point ``(3,)`` gives ``(*b, 3)``; a cloud ``(N, 3)`` gives ``(*b, N, 3)``: every
+        pose of a batch maps the whole cloud.
+        """
+        R = self.rotation
+        if points.ndim == 1:
+            return jnp.einsum("...ij,j->...i", R, points) + self.translation
+        return points @ jnp.swapaxes(R, -1, -2) + self.translation[..., None, :]
 
-        The rotation increment acts in the mesh frame about ``pivot`` (mesh-frame point,
+    def compose(self, other: Pose) -> Pose:
+        """``self ∘ other``: first ``other``, then ``self`` (also written ``self @ other``)."""
+        R = self.rotation
+        return Pose(so3_log(R @ other.rotation), jnp.einsum("...ij,...j->...i", R, other.translation) + self.translation)
+
+    def __matmul__(self, other: Pose) -> Pose:
+        """:meth:`compose`."""
+        return self.compose(other)
+
+    def inverse(self) -> Pose:
+        """The inverse transform, phone frame → mesh frame."""
+        Rt = jnp.swapaxes(self.rotation, -1, -2)
+        return Pose(-self.rotvec, -jnp.einsum("...ij,...j->...i", Rt, self.translation))
+
+    def retract(self, delta: Float[Array, "6"], pivot: Float[Array, "3"] | None = None) -> Pose:
+        """The pose moved by a tangent ``delta = (dω, dt)``.
+
+        The rotation increment acts in the mesh frame about ``pivot`` (a mesh-frame point,
         default the origin), so that rotating leaves the pivot in place and translation and
         rotation stay decoupled; ``dt`` is a phone-frame translation of the pivot, in mm.
         """
@@ -107,6 +157,6 @@ class Pose(eqx.Module):
         if pivot is None:
             t = self.translation + delta[3:]
         else:
-            # Keep the pivot's image fixed under dw:  R p + t' = R0 p + t0 + dt.
+            # Keep the pivot's image fixed under dω:  R p + t' = R0 p + t0 + dt.
             t = self.translation + delta[3:] + (R0 - R) @ pivot
         return Pose(so3_log(R), t)

@@ -33,7 +33,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._camera import Camera, Z_NEAR_MM, project
+from ._camera import Camera, project
+
+__all__ = [
+    "SilhouetteSettings", "render_silhouette", "soft_silhouette", "soft_silhouette_reference", "tile_overflow",
+    "window_origin",
+]
 
 _EPS = 1e-12  # guards |e|² of a zero-length edge
 
@@ -74,31 +79,51 @@ class SilhouetteSettings:
         return math.sqrt(self.cull_tail * self.sigma)
 
 
-def _edge_terms(px, py, tri):
-    """Signed squared distance ``δ d²`` from points to triangles.
+def _closest_edge(px, py, tri):
+    """Signed squared distance ``δ d²`` from points to triangles, and its derivatives.
 
     ``px, py`` and the corner coordinates ``tri[..., k, c]`` broadcast against each other,
     e.g. points ``(P, 1)`` against faces ``(1, K)`` give ``(P, K)``. Coordinates are kept as
     separate arrays: XLA on CPU vectorises that several times better than a trailing axis
     of size 2.
-    """
-    ax, ay = tri[..., 0, 0], tri[..., 0, 1]
-    bx, by = tri[..., 1, 0], tri[..., 1, 1]
-    cx, cy = tri[..., 2, 0], tri[..., 2, 1]
 
-    def edge(ox, oy, ex, ey):
+    Returns ``(δ d², grads)`` with ``grads`` the six arrays ``∂(δ d²)/∂corner`` (x, y per
+    corner). Only the nearest edge moves ``d²``: with ``r`` the offset from its closest point
+    and ``t`` the position along it, ``∂d²/∂a = −2(1 − t) r`` and ``∂d²/∂b = −2 t r``. A
+    caller that uses only the distance pays nothing for the derivatives (XLA drops them).
+    """
+    corners = [(tri[..., k, 0], tri[..., k, 1]) for k in range(3)]
+    best = None
+    cross = []
+    for k in range(3):
+        (ox, oy), (nx, ny) = corners[k], corners[(k + 1) % 3]
+        ex, ey = nx - ox, ny - oy
         qx, qy = px - ox, py - oy
         inv = 1.0 / jnp.maximum(ex * ex + ey * ey, _EPS)
         t = jnp.clip((qx * ex + qy * ey) * inv, 0.0, 1.0)
         rx, ry = qx - t * ex, qy - t * ey
-        return rx * rx + ry * ry, ex * qy - ey * qx
-
-    d0, c0 = edge(ax, ay, bx - ax, by - ay)
-    d1, c1 = edge(bx, by, cx - bx, cy - by)
-    d2, c2 = edge(cx, cy, ax - cx, ay - cy)
-    d2min = jnp.minimum(jnp.minimum(d0, d1), d2)
+        d2 = rx * rx + ry * ry
+        cross.append(ex * qy - ey * qx)
+        if best is None:
+            best = (d2, jnp.zeros(d2.shape, jnp.int32), t, rx, ry)
+        else:
+            closer = d2 < best[0]
+            best = tuple(jnp.where(closer, new, old) for new, old in zip((d2, k, t, rx, ry), best, strict=True))
+    d2, k, t, rx, ry = best
+    c0, c1, c2 = cross
     inside = ((c0 > 0) & (c1 > 0) & (c2 > 0)) | ((c0 < 0) & (c1 < 0) & (c2 < 0))
-    return jnp.where(inside, d2min, -d2min)
+    sign = jnp.where(inside, 1.0, -1.0)
+    grads = []
+    for corner in range(3):
+        # Corner `corner` is the start of edge `corner` and the end of edge `corner - 1`.
+        w = jnp.where(k == corner, -(1.0 - t), 0.0) + jnp.where(k == (corner - 1) % 3, -t, 0.0)
+        grads += [2.0 * sign * w * rx, 2.0 * sign * w * ry]
+    return sign * d2, grads
+
+
+def _signed_d2(px, py, tri):
+    """``δ d²`` alone (:func:`_closest_edge` without the derivatives)."""
+    return _closest_edge(px, py, tri)[0]
 
 
 def _window_pixels(size: int, dtype) -> tuple[Float[Array, "S S"], Float[Array, "S S"]]:
@@ -134,7 +159,7 @@ def soft_silhouette_reference(
     """
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
     u, v = _window_pixels(settings.window, verts_uv.dtype)
-    sd2 = _edge_terms(scale * u.reshape(-1, 1), scale * v.reshape(-1, 1), tri[None])
+    sd2 = _signed_d2(scale * u.reshape(-1, 1), scale * v.reshape(-1, 1), tri[None])
     D = jax.nn.sigmoid(sd2 / settings.sigma)
     D = jnp.where(valid[None, :], D, 0.0)
     A = 1.0 - jnp.prod(1.0 - D, axis=-1)
@@ -150,7 +175,7 @@ def _tile_keys(tri, valid, settings: SilhouetteSettings):
     t, n = settings.tile, settings.window // settings.tile
     c = jnp.arange(n, dtype=tri.dtype) * t + (t - 1) / 2.0
     cu, cv = jnp.meshgrid(c, c, indexing="xy")
-    sd2 = _edge_terms(cu.reshape(-1, 1), cv.reshape(-1, 1), tri[None])
+    sd2 = _signed_d2(cu.reshape(-1, 1), cv.reshape(-1, 1), tri[None])
     signed = -jnp.sign(sd2) * jnp.sqrt(jnp.abs(sd2))
     signed = jnp.where(valid[None], signed, jnp.inf)
     reach = (t - 1) / math.sqrt(2.0) + settings.cull_margin
@@ -190,41 +215,6 @@ def tile_overflow(
     return jnp.max(jnp.where(saturated, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
 
 
-def _closest_edge(px, py, tri):
-    """Per point-face pair: ``δ d²``, and ``∂(δ d²)/∂corner`` as six arrays (x, y per corner).
-
-    Only the nearest edge moves ``d²``: with ``r`` the offset from its closest point and
-    ``t`` the position along it, ``∂d²/∂a = −2(1 − t) r`` and ``∂d²/∂b = −2 t r``.
-    """
-    corners = [(tri[..., k, 0], tri[..., k, 1]) for k in range(3)]
-    best = None
-    cross = []
-    for k in range(3):
-        (ox, oy), (nx, ny) = corners[k], corners[(k + 1) % 3]
-        ex, ey = nx - ox, ny - oy
-        qx, qy = px - ox, py - oy
-        inv = 1.0 / jnp.maximum(ex * ex + ey * ey, _EPS)
-        t = jnp.clip((qx * ex + qy * ey) * inv, 0.0, 1.0)
-        rx, ry = qx - t * ex, qy - t * ey
-        d2 = rx * rx + ry * ry
-        cross.append(ex * qy - ey * qx)
-        if best is None:
-            best = (d2, jnp.zeros(d2.shape, jnp.int32), t, rx, ry)
-        else:
-            closer = d2 < best[0]
-            best = tuple(jnp.where(closer, new, old) for new, old in zip((d2, k, t, rx, ry), best))
-    d2, k, t, rx, ry = best
-    c0, c1, c2 = cross
-    inside = ((c0 > 0) & (c1 > 0) & (c2 > 0)) | ((c0 < 0) & (c1 < 0) & (c2 < 0))
-    sign = jnp.where(inside, 1.0, -1.0)
-    grads = []
-    for corner in range(3):
-        # Corner `corner` is the start of edge `corner` and the end of edge `corner - 1`.
-        w = jnp.where(k == corner, -(1.0 - t), 0.0) + jnp.where(k == (corner - 1) % 3, -t, 0.0)
-        grads += [2.0 * sign * w * rx, 2.0 * sign * w * ry]
-    return sign * d2, grads
-
-
 def _tile_pixels(settings: SilhouetteSettings, dtype):
     """Pixel centres of every tile in window coordinates: ``(T, t², 1)`` each for u and v."""
     t, n = settings.tile, settings.window // settings.tile
@@ -239,7 +229,7 @@ def _tile_pixels(settings: SilhouetteSettings, dtype):
 def _tiled_coverage(sel, near, inv_sigma, settings: SilhouetteSettings):
     """``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
     pu, pv = _tile_pixels(settings, sel.dtype)
-    sd2 = _edge_terms(pu, pv, sel[:, None])
+    sd2 = _signed_d2(pu, pv, sel[:, None])
     terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 * inv_sigma), 0.0)
     return -jnp.expm1(-jnp.sum(terms, axis=-1))
 
@@ -317,14 +307,3 @@ def window_origin(
 ) -> Float[Array, "2"]:
     """Integer window origin that centres the window on ``center_uv`` (view pixels)."""
     return jnp.round(center_uv - scale * (settings.window - 1) / 2.0)
-
-
-__all__ = [
-    "SilhouetteSettings",
-    "soft_silhouette",
-    "soft_silhouette_reference",
-    "tile_overflow",
-    "render_silhouette",
-    "window_origin",
-    "Z_NEAR_MM",
-]
