@@ -21,9 +21,15 @@ Imports nothing (the dataset readers use it without JAX).
 
 from __future__ import annotations
 
-__all__ = ["DIGITS", "HANDS", "VIEWS"]
+__all__ = ["DIGITS", "HANDS", "MIN_FINGER_AREA_PX", "VIEWS"]
 
 #: The two mirror views, in the order of every view axis.
 VIEWS: tuple[str, str] = ("rear", "top")
 HANDS: tuple[str, str] = ("left", "right")
 DIGITS: tuple[str, str] = ("thumb", "index")
+
+#: The smallest connected mask region (px) that counts as a finger, in views of about
+#: 256 × 256 px: a distal phalanx covers several hundred pixels in either mirror view, while
+#: sensor noise and compression leave specks of a few tens at most. The segmenters' default,
+#: tip detection's and the labelling's "no finger" test all use this one value.
+MIN_FINGER_AREA_PX = 150

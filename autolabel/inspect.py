@@ -29,8 +29,7 @@ given by the caller. Without a mesh the silhouette layer is left out and the pag
 Figures are built with :class:`matplotlib.figure.Figure` (no pyplot state), so this module
 works headless and leaves a notebook's backend alone. The notebooks use :func:`fit_figure`.
 
-:func:`frame_problem` rebuilds one frame's fitting targets and start pose as the labelling
-does, for re-fitting a frame by hand (notebook 02). The last section holds what the
+The last section holds what the
 calibration notebook needs: a planar-texture renderer for
 synthetic ChArUco/marker views (:func:`render_plane`, :func:`synthetic_calibration_views`),
 the mirror planes implied by a rig (:func:`mirror_planes`) and a 3D figure of the virtual
@@ -636,60 +635,6 @@ def worst_frames(arrays: Mapping[str, np.ndarray], k: int = 12) -> dict[str, lis
     return out
 
 
-# ----------------------------------------------------------------------------- one frame's problem
-
-
-@dataclass
-class FrameProblem:
-    """One frame's fitting problem, as :func:`autolabel.label.label_chunk` poses it.
-
-    Attributes:
-        stem: the frame.
-        prep: :class:`autolabel.label.FramePrep` (tips, axes, θ, refined masks, reason).
-        views: stacked :class:`autolabel.losses.ViewTargets` ``(2, ...)`` [rear, top].
-        cameras: stacked cameras ``(2,)``.
-        mesh: :class:`autolabel.losses.MeshArrays`.
-        init: the geometric initial :class:`autolabel.rasterizer.Pose`.
-    """
-
-    stem: str
-    prep: object
-    views: object
-    cameras: Camera
-    mesh: object
-    init: object
-
-
-def frame_problem(session, stem: str, settings=None, mesh: Mesh | None = None, masks=None) -> FrameProblem:
-    """Targets, cameras and start pose of one frame, built as the labelling builds them.
-
-    Parameters
-    ----------
-    session : an opened :class:`autolabel.label.Session` (or its folder).
-    stem : the frame.
-    settings : :class:`autolabel.label.LabelSettings` (default ones).
-    mesh : default the built-in mesh of the session's digit.
-    masks : ``{view: {stem: mask}}`` (default the session's own, through ``MaskSource``).
-
-    Raises ValueError when the frame cannot be fitted (the front end's reason).
-    """
-    from .label import LabelSettings, MaskSource, Session, frame_targets, open_session, prepare_frame
-    from .meshes import MeshArrays
-
-    session = session if isinstance(session, Session) else open_session(session)
-    settings = settings or LabelSettings()
-    mesh = mesh if mesh is not None else builtin(session.digit)
-    masks = masks if masks is not None else MaskSource(session).masks([stem])
-    prep = prepare_frame(stem, {v: masks[v][stem] for v in VIEWS}, session, mesh, settings)
-    if prep.reason:
-        raise ValueError(f"{session.path}: frame {stem} is not fitted: {prep.reason}")
-    arrays = MeshArrays.from_mesh(mesh)
-    frames = frame_targets([prep], session, arrays, settings)
-    first = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
-    views, init, cameras = first(frames.views), first(frames.init), session.rig.stacked(VIEWS)
-    return FrameProblem(stem, prep, views, cameras, arrays, init)
-
-
 # ----------------------------------------------------------------------------- plots
 
 
@@ -1227,9 +1172,9 @@ def rig_figure(rig: Rig, depth_mm: Mapping[str, float] | float | None = None, mi
 
 
 __all__ = [
-    "FrameProblem", "Fits", "ViewLayers", "MASK_RGB", "SILHOUETTE_RGB", "TIP_EST_RGB", "TIP_PROJ_RGB",
+    "Fits", "ViewLayers", "MASK_RGB", "SILHOUETTE_RGB", "TIP_EST_RGB", "TIP_PROJ_RGB",
     "contact_sheet", "crop_box", "dataset_mesh", "draw_layers", "draw_fit_overlay", "draw_phone", "fit_figure", "fitted_rows",
-    "fitted_silhouette", "frame_layers", "frame_problem", "frame_overlays", "frustum_corners", "inspect_dataset", "load_fits",
+    "fitted_silhouette", "frame_layers", "frame_overlays", "frustum_corners", "inspect_dataset", "load_fits",
     "mirror_planes", "plot_histograms", "plot_timeline", "plot_trajectory", "project_points", "render_plane",
     "rig_figure", "row_caption", "select_frames", "synthetic_calibration_views", "undistort_normalized",
     "worst_frames",

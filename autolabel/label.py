@@ -39,7 +39,7 @@ from .io import list_images, read_rgb
 from .losses import ViewTargets, prepare_view, render_view
 from .meshes import Mesh, MeshArrays, builtin
 from .preprocess import preprocess_session
-from .rasterizer import Pose
+from .rasterizer import Camera, Pose
 from .rig import Rig, load_rig
 from .segment import BackgroundSkinSegmenter, MaskError, is_no_finger, load_masks
 from .smooth import (
@@ -484,6 +484,57 @@ def label_chunk(
 
 def _nan2(x):
     return np.asarray(x, np.float64) if np.all(np.isfinite(x)) else None
+
+
+# ----------------------------------------------------------------------------- one frame, by hand
+
+
+@dataclass
+class FrameProblem:
+    """One frame's fitting problem, as :func:`autolabel.label.label_chunk` poses it.
+
+    Attributes:
+        stem: the frame.
+        prep: :class:`autolabel.label.FramePrep` (tips, axes, θ, refined masks, reason).
+        views: stacked :class:`autolabel.losses.ViewTargets` ``(2, ...)`` [rear, top].
+        cameras: stacked cameras ``(2,)``.
+        mesh: :class:`autolabel.losses.MeshArrays`.
+        init: the geometric initial :class:`autolabel.rasterizer.Pose`.
+    """
+
+    stem: str
+    prep: object
+    views: object
+    cameras: Camera
+    mesh: object
+    init: object
+
+
+def frame_problem(session, stem: str, settings=None, mesh: Mesh | None = None, masks=None) -> FrameProblem:
+    """Targets, cameras and start pose of one frame, built as the labelling builds them.
+
+    Parameters
+    ----------
+    session : an opened :class:`autolabel.label.Session` (or its folder).
+    stem : the frame.
+    settings : :class:`autolabel.label.LabelSettings` (default ones).
+    mesh : default the built-in mesh of the session's digit.
+    masks : ``{view: {stem: mask}}`` (default the session's own, through ``MaskSource``).
+
+    Raises ValueError when the frame cannot be fitted (the front end's reason).
+    """
+    session = session if isinstance(session, Session) else open_session(session)
+    settings = settings or LabelSettings()
+    mesh = mesh if mesh is not None else builtin(session.digit)
+    masks = masks if masks is not None else MaskSource(session).masks([stem])
+    prep = prepare_frame(stem, {v: masks[v][stem] for v in VIEWS}, session, mesh, settings)
+    if prep.reason:
+        raise ValueError(f"{session.path}: frame {stem} is not fitted: {prep.reason}")
+    arrays = MeshArrays.from_mesh(mesh)
+    frames = frame_targets([prep], session, arrays, settings)
+    first = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
+    views, init, cameras = first(frames.views), first(frames.init), session.rig.stacked(VIEWS)
+    return FrameProblem(stem, prep, views, cameras, arrays, init)
 
 
 # ----------------------------------------------------------------------------- progress
