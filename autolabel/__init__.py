@@ -1,11 +1,72 @@
 """autolabel: 3D fingertip pose labels from two-mirror phone footage by differentiable rendering.
 
-Conventions, stated once (DESIGN.md): millimetres, radians, pixels. The phone frame has its
-origin at the middle of the top bezel, x to the right seen from the front, y toward the top
-edge (the screen lies at y < 0), z out of the screen toward the user. Cameras follow OpenCV:
-``X_cam = R @ X_phone + t``, pixel (0, 0) is the centre of the top-left pixel. Views are
-``rear`` and ``top``; hands ``left``/``right``; digits ``thumb``/``index``. A pose maps the
-phalanx-mesh frame to the phone frame.
+The names a user needs are here; each lives in the module of its stage (DESIGN.md's data
+flow), and the conventions (units, frames, cameras) are stated once in
+:mod:`autolabel.conventions`::
+
+    import autolabel as al
+    report = al.label_sessions(["session01"], "out/labels.parquet", al.LabelSettings())
+    labels = al.load("out/labels.parquet")        # dict of numpy arrays
+
+The package imports its parts on first use, so ``import autolabel.datasets`` (what a
+trainer needs) does not load JAX.
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
 __version__ = "0.1.0"
+
+#: Public name → the module that defines it.
+_EXPORTS = {
+    "AutolabelError": "errors",
+    "Camera": "rasterizer",
+    "FitSettings": "fit",
+    "LabelSettings": "label",
+    "Mesh": "meshes",
+    "PhoneGeometry": "rig",
+    "Pose": "rasterizer",
+    "QualitySettings": "quality",
+    "Rig": "rig",
+    "RunSettings": "label",
+    "Session": "session",
+    "TipSettings": "tips",
+    "builtin": "meshes",
+    "iter_batches": "datasets",
+    "label_sessions": "label",
+    "load": "datasets",
+    "load_mesh": "meshes",
+    "load_rig": "rig",
+    "make_session": "synth",
+    "open_session": "session",
+}
+
+__all__ = ["__version__", *sorted(_EXPORTS)]
+
+if TYPE_CHECKING:
+    from .datasets import iter_batches, load
+    from .errors import AutolabelError
+    from .fit import FitSettings
+    from .label import LabelSettings, RunSettings, label_sessions
+    from .meshes import Mesh, builtin, load_mesh
+    from .quality import QualitySettings
+    from .rasterizer import Camera, Pose
+    from .rig import PhoneGeometry, Rig, load_rig
+    from .session import Session, open_session
+    from .synth import make_session
+    from .tips import TipSettings
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'autolabel' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

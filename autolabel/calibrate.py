@@ -418,10 +418,10 @@ def _gray(image: np.ndarray) -> np.ndarray:
     if img.ndim == 3:
         code = {3: cv2.COLOR_RGB2GRAY, 4: cv2.COLOR_RGBA2GRAY}.get(img.shape[2])
         if code is None:
-            raise ValueError(f"image with {img.shape[2]} channels; expected 1, 3 or 4")
+            raise CalibrationError(f"image with {img.shape[2]} channels; expected 1, 3 or 4")
         img = cv2.cvtColor(img, code)
     if img.ndim != 2:
-        raise ValueError(f"expected an (H, W) or (H, W, C) image, got shape {img.shape}")
+        raise CalibrationError(f"expected an (H, W) or (H, W, C) image, got shape {img.shape}")
     return np.ascontiguousarray(img)
 
 

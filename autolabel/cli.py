@@ -1,7 +1,9 @@
 """``autolabel`` command line: parses arguments and calls the package; nothing else.
 
-Errors in the input (a bad rig, a missing file, an existing output) print one line naming
-the file and exit with status 2.
+Errors in the input (an :class:`~autolabel.errors.AutolabelError`: a bad rig, a missing
+file, an existing output; or the file system's own) print one line naming the file and exit
+with status 1; usage errors exit with status 2 (argparse). Anything else is a bug and keeps
+its traceback.
 """
 
 from __future__ import annotations
@@ -24,28 +26,34 @@ def _enable_compilation_cache() -> None:
 def _label_settings(args):
     import dataclasses
 
-    from .fit import FitSettings
-    from .label import LabelSettings
+    from .errors import SettingsError
+    from .fit import FitSettings, SolverSettings
+    from .label import LabelSettings, RunSettings
 
-    fit = FitSettings(solver=args.solver, lanes=args.lanes)
-    chunk = args.chunk if args.chunk is not None else LabelSettings().chunk
+    defaults = LabelSettings()
+    chunk = args.chunk if args.chunk is not None else defaults.chunk
     if chunk < 1:
-        raise ValueError(f"--chunk must be at least 1, got {chunk}")
-    return dataclasses.replace(LabelSettings(), fit=fit, chunk=chunk)
+        raise SettingsError(f"--chunk must be at least 1, got {chunk}")
+    if args.lanes < 1:
+        raise SettingsError(f"--lanes must be at least 1, got {args.lanes}")
+    fit = dataclasses.replace(defaults.fit, solver=SolverSettings(method=args.solver))
+    return dataclasses.replace(defaults, fit=fit, chunk=chunk), RunSettings(lanes=args.lanes)
 
 
 def cmd_label(args) -> int:
+    from .errors import SettingsError
     from .label import label_sessions
     from .meshes import load_mesh
 
     mesh = None
     if args.mesh:
         if args.tip_vertex is None:
-            raise ValueError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
+            raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
+    settings, run = _label_settings(args)
     rep = label_sessions(
-        args.sessions, args.out, _label_settings(args), mesh=mesh, hand=args.hand, digit=args.digit,
-        resume=args.resume, progress=not args.quiet,
+        args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
+        resume=args.resume, progress=not args.quiet, run=run,
     )
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
           f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
@@ -197,14 +205,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    from .errors import AutolabelError
+
     args = build_parser().parse_args(argv)
     _enable_compilation_cache()
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        # Input errors (RigError, SessionError, MaskError, DatasetError, ... are ValueErrors).
+    except (AutolabelError, OSError) as e:
         print(f"autolabel {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return 1
     except KeyboardInterrupt:
         print(f"autolabel {args.command}: interrupted; finished chunks are kept (rerun with --resume)", file=sys.stderr)
         return 130

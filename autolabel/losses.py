@@ -10,9 +10,10 @@ Per view ``v`` with rendered soft silhouette ``m_proj``, refined mask ``m_est`` 
     L      = Σ_v L_sil + α L_dist + β L_tips                                  (5)
 
 with ``m^x``, ``m^y`` the column and row sums over the whole ``W × H`` view. Every term is a
-sum of squares, so :func:`residuals` returns the vector ``r`` with ``L = ‖r‖² + c``; the
-constant ``c`` (mask mass outside the rendered window, where ``m_proj = 0``) is carried in
-:class:`ViewTargets` so that :func:`total_loss` is the paper's ``L`` exactly.
+sum of squares, so :meth:`FitProblem.residuals` returns the vector ``r`` with
+``L = ‖r‖² + c``; the constant ``c`` (mask mass outside the rendered window, where
+``m_proj = 0``) is carried in :class:`ViewTargets` so that :meth:`FitProblem.loss` is the
+paper's ``L`` exactly.
 
 The silhouette is rendered in a window of ``S × S`` samples at pitch ``scale`` (view px),
 see :func:`autolabel.rasterizer.soft_silhouette`; each sample stands for ``scale²`` view
@@ -22,6 +23,7 @@ samples by :func:`prepare_view`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -31,8 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .errors import SettingsError
 from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, project, soft_silhouette
+
+__all__ = ["FitProblem", "LossSettings", "ViewTargets", "choose_window", "matched_target", "prepare_view",
+           "view_residuals", "weight_map"]
 
 
 @dataclass(frozen=True)
@@ -70,9 +76,9 @@ class LossSettings:
 
     def __post_init__(self):
         if self.weight not in ("paper", "tip"):
-            raise ValueError(f"weight must be 'paper' or 'tip', got {self.weight!r}")
+            raise SettingsError(f"weight must be 'paper' or 'tip', got {self.weight!r}")
         if self.target not in ("matched", "binary"):
-            raise ValueError(f"target must be 'matched' or 'binary', got {self.target!r}")
+            raise SettingsError(f"target must be 'matched' or 'binary', got {self.target!r}")
 
 
 class ViewTargets(eqx.Module):
@@ -245,16 +251,16 @@ def prepare_view(
 def render_view(
     pose: Pose, mesh: MeshArrays, camera: Camera, target: ViewTargets, sil: SilhouetteSettings
 ) -> tuple[Float[Array, "S S"], Float[Array, "2"]]:
-    """The window's soft silhouette and the projected tip vertex for one view."""
+    """The window's soft silhouette ``(S, S)`` and the projected tip vertex ``(2,)`` for one view."""
     uv, depth = project(camera, pose.apply(mesh.vertices))
     A = soft_silhouette(uv, mesh.faces, target.origin, sil, depth, target.scale)
-    tip_uv, _ = project(camera, pose.apply(mesh.tip[None])[0])
+    tip_uv, _ = project(camera, pose.apply(mesh.tip))
     return A, tip_uv
 
 
 def view_residuals(
     A: Float[Array, "S S"], tip_uv: Float[Array, "2"], target: ViewTargets, settings: LossSettings
-) -> Float[Array, "R"]:
+) -> Float[Array, " R"]:
     """Residuals of one view: silhouette ``S²``, distribution ``2S``, tip ``2``."""
     s = target.scale
     W, H = target.image_size
@@ -271,54 +277,63 @@ def view_residuals(
     return jnp.concatenate([sil, dist, tip])
 
 
-def residuals(
-    pose: Pose,
-    mesh: MeshArrays,
-    cameras: Camera,
-    targets: ViewTargets,
-    sil: SilhouetteSettings,
-    settings: LossSettings,
-) -> Float[Array, "R"]:
-    """All residuals of equation (5) for a stack of views (leading axis of ``cameras``/``targets``)."""
+class FitProblem(eqx.Module):
+    """One frame's fitting problem: the mesh, the views' cameras and targets, and the loss.
 
-    def one(camera, target):
-        A, tip_uv = render_view(pose, mesh, camera, target, sil)
-        return view_residuals(A, tip_uv, target, settings)
+    A pytree, so it passes through ``jit`` and ``vmap`` (stack the ``targets`` for frames);
+    the settings are static. The paper's loss (5) is :meth:`loss`; it equals
+    ``‖residuals‖² + Σ targets.constant``.
 
-    return jax.vmap(one)(cameras, targets).ravel()
+    Attributes
+    ----------
+    mesh : the phalanx as device arrays.
+    cameras : the views' cameras, stacked along a leading view axis ``(V,)``.
+    targets : the views' targets, stacked the same way ``(V, ...)``.
+    settings : the loss weights (static).
+    silhouette : how silhouettes are rendered (static).
 
+    Examples
+    --------
+    >>> problem = FitProblem(mesh, rig.stacked(), targets, LossSettings(), SilhouetteSettings())  # doctest: +SKIP
+    >>> float(problem.loss(pose)), problem.terms(pose)["tips"]  # doctest: +SKIP
+    """
 
-def total_loss(
-    pose: Pose,
-    mesh: MeshArrays,
-    cameras: Camera,
-    targets: ViewTargets,
-    sil: SilhouetteSettings,
-    settings: LossSettings,
-) -> Float[Array, ""]:
-    """The scalar general loss ``L`` of equation (5), constants included."""
-    r = residuals(pose, mesh, cameras, targets, sil, settings)
-    return jnp.sum(r * r) + jnp.sum(targets.constant)
+    mesh: MeshArrays
+    cameras: Camera
+    targets: ViewTargets
+    settings: LossSettings = eqx.field(static=True)
+    silhouette: SilhouetteSettings = eqx.field(static=True)
 
+    def with_settings(self, settings: LossSettings, silhouette: SilhouetteSettings | None = None) -> FitProblem:
+        """The same problem with other loss weights (and silhouette settings)."""
+        return FitProblem(self.mesh, self.cameras, self.targets, settings, silhouette or self.silhouette)
 
-def loss_terms(
-    pose: Pose,
-    mesh: MeshArrays,
-    cameras: Camera,
-    targets: ViewTargets,
-    sil: SilhouetteSettings,
-    settings: LossSettings,
-) -> dict[str, Float[Array, "V"]]:
-    """Each term of (5) per view, unweighted (``L_sil`` without the outside constant)."""
+    def render(self, pose: Pose) -> tuple[Float[Array, "V S S"], Float[Array, "V 2"]]:
+        """Each view's soft silhouette in its window and its projected tip vertex."""
+        return jax.vmap(lambda c, t: render_view(pose, self.mesh, c, t, self.silhouette))(self.cameras, self.targets)
 
-    def one(camera, target):
-        A, tip_uv = render_view(pose, mesh, camera, target, sil)
-        r = view_residuals(A, tip_uv, target, LossSettings(1.0, 1.0, settings.weight, settings.tip_gain))
-        S = A.shape[0]
-        return {
-            "silhouette": jnp.sum(r[: S * S] ** 2),
-            "dist": jnp.sum(r[S * S : S * S + 2 * S] ** 2),
-            "tips": jnp.sum(r[-2:] ** 2),
-        }
+    def residuals(self, pose: Pose) -> Float[Array, " R"]:
+        """All residuals of equation (5), the views one after the other."""
+        A, tip_uv = self.render(pose)
+        return jax.vmap(lambda a, u, t: view_residuals(a, u, t, self.settings))(A, tip_uv, self.targets).ravel()
 
-    return jax.vmap(one)(cameras, targets)
+    def loss(self, pose: Pose) -> Float[Array, ""]:
+        """The scalar general loss ``L`` of equation (5), constants included."""
+        r = self.residuals(pose)
+        return jnp.sum(r * r) + jnp.sum(self.targets.constant)
+
+    def terms(self, pose: Pose) -> dict[str, Float[Array, " V"]]:
+        """Each term of (5) per view, unweighted (``L_sil`` without the outside constant)."""
+        A, tip_uv = self.render(pose)
+        unit = dataclasses.replace(self.settings, alpha=1.0, beta=1.0, beta_vertex=None)
+
+        def one(a, u, t):
+            r = view_residuals(a, u, t, unit)
+            S = a.shape[0]
+            return {
+                "silhouette": jnp.sum(r[: S * S] ** 2),
+                "dist": jnp.sum(r[S * S : S * S + 2 * S] ** 2),
+                "tips": jnp.sum(r[-2:] ** 2),
+            }
+
+        return jax.vmap(one)(A, tip_uv, self.targets)

@@ -572,7 +572,7 @@ class BackgroundSkinSegmenter:
         if model is None:
             model = self.fit(views, view).backgrounds[view]
         if model.median_lab.shape != views.shape[1:]:
-            raise ValueError(f"view {view!r}: background model is {model.size[0]}×{model.size[1]}, "
+            raise MaskError(f"view {view!r}: background model is {model.size[0]}×{model.size[1]}, "
                              f"views are {views.shape[2]}×{views.shape[1]}")
         masks = np.zeros(views.shape[:3], bool)
         prior = None

@@ -182,18 +182,6 @@ def smooth_rotations(
     return out
 
 
-def smooth_poses(
-    rotations: np.ndarray, tips: np.ndarray, ok: np.ndarray, settings: SmoothSettings = SmoothSettings()
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Smoothed ``(rotations (N, 3, 3), tips (N, 3), half_window)`` of one track.
-
-    The half-window is chosen on the tip track (:func:`choose_half_window`) and used for
-    the rotations too. The caller rebuilds translations as ``tip − R · mesh_tip``.
-    """
-    h = choose_half_window(tips, ok, settings)
-    return smooth_rotations(rotations, ok, h, settings.order), smooth_track(tips, ok, h, settings.order), h
-
-
 def trend_deviations(
     values: np.ndarray, ok: np.ndarray, half_window: int = 4, order: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:

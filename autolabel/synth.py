@@ -388,6 +388,32 @@ class SessionTruth:
     distal_mask: np.ndarray = field(repr=False)  # (N, 2, H, W) bool
 
 
+def truth_prep(truth: SessionTruth, i: int, rig: Rig, mesh: Mesh, on_vertex: bool = False):
+    """What a perfect front end would find on frame ``i``: a :class:`~autolabel.targets.FramePrep`.
+
+    The true distal-phalanx masks as the refined masks, the projected tip vertex as each
+    view's 2D tip (``on_vertex`` marks it as such for the fit), the phalanx's image direction
+    from the mask's principal axis, θ from the true tip's depth. It isolates the fitter from
+    the tip detector in tests and benchmarks.
+    """
+    from .targets import FramePrep
+    from .tips import default_theta, principal_axis
+
+    stem = truth.stems[i]
+    if not truth.present[i]:
+        return FramePrep(stem, reason="no finger", label="no_finger")
+    prep = FramePrep(stem, label=truth.digit)
+    reference = rig.phone.screen_centre_mm
+    for j, v in enumerate(VIEWS):
+        m, tip = truth.distal_mask[i, j], truth.tip_2d[i, j]
+        c, a = principal_axis(m)
+        prep.tips[j], prep.axes[j] = tip, a if a @ (tip - c) >= 0 else -a
+        prep.theta[j] = default_theta(rig[v], mesh.length_mm, tip_mm=truth.tip[i], reference_mm=reference)
+        prep.on_vertex[j] = on_vertex
+        prep.refined.append(m)
+    return prep
+
+
 def make_session(
     out_dir: str | os.PathLike,
     hand: str = "right",

@@ -3,8 +3,8 @@
 Sessions: the paper's rig (:func:`autolabel.synth.paper_rig`), tap motion, both hands and
 both digits, with clean masks and with :class:`autolabel.synth.MaskNoise` (a segmenter's
 kind of errors). The figures that count use the realistic path: the session's full-finger
-masks → :func:`autolabel.tips.detect_tips` (2D tips, refined distal masks, θ) →
-:func:`autolabel.losses.prepare_view` → :func:`autolabel.fit.geometric_init` →
+masks → :func:`autolabel.targets.prepare_frame` (2D tips, refined distal masks, θ) →
+:func:`autolabel.targets.frame_targets` (targets, geometric starts) →
 :func:`autolabel.fit.fit_sequence`. The ``truth-tips`` row builds the targets from the
 session's ground truth instead (distal masks, projected tip vertex): it isolates the fitter
 from the mask and tip stages.
@@ -13,10 +13,10 @@ Per session and variant: tip-vertex error (median, p95, max, mm), full rotation 
 (geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
 the fit alone after compilation (one chunk is fitted first to compile; the whole session is
 then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
-two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper weight map, matched target, ``chunk=16``):
+two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper weight map, matched target, runs of 16 frames):
 
 * solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
-* ``cold``: ``chunk=1``, every frame from its geometric initialisation;
+* ``cold``: ``restart_every=1``, every frame from its geometric initialisation;
 * ``one-stage``: ``beta_final=None``, the paper's tip term to the end;
 * ``w=tip``: ``LossSettings(weight="tip")``; ``binary``: ``LossSettings(target="binary")``;
 * ``no-care``: ``LossSettings(uncertain_beyond=None)``, the refined mask fitted everywhere
@@ -24,7 +24,7 @@ two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e
 * ``no-prior``: no temporal prior on warm-started frames (the paper's independent fits);
 * ``warm-both``: warm-started frames run both stages too (by default they skip the first,
   tip-guided one);
-* ``smoothed``: the base fits after :func:`autolabel.smooth.smooth_poses` over the frames
+* ``smoothed``: the base fits smoothed in time (:mod:`autolabel.smooth`) over the frames
   with a usable fit, as ``autolabel label`` writes them (the strength is chosen per session
   from the fits' scatter); not timed again (its fps is the base fit's);
 * ``truth-tips``: targets from the ground truth (extra): the exact distal masks and the
@@ -51,11 +51,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from autolabel import fit, losses, smooth, synth  # noqa: E402
-from autolabel.meshes import builtin  # noqa: E402
+from autolabel import fit, smooth, synth  # noqa: E402
+from autolabel.meshes import MeshArrays, builtin  # noqa: E402
 
 TARGET_FPS = 30.0
-MAXED = [c for c in range(0, 32) if "max_steps" in fit.result_name(c)]  # usable: the best iterate
+MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in n]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
             "warm-both", "truth-tips")
@@ -67,16 +67,16 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
     table = {
         "base": (base, "detected"),
         "smoothed": (base, "detected"),
-        "gn": (r(base, solver="gn"), "detected"),
-        "bfgs": (r(base, solver="bfgs"), "detected"),
-        "gd": (r(base, solver="gd"), "detected"),
-        "cold": (r(base, chunk=1), "detected"),
-        "one-stage": (r(base, beta_final=None), "detected"),
+        "gn": (r(base, solver=r(base.solver, method="gn")), "detected"),
+        "bfgs": (r(base, solver=r(base.solver, method="bfgs")), "detected"),
+        "gd": (r(base, solver=r(base.solver, method="gd")), "detected"),
+        "cold": (r(base, tracking=r(base.tracking, restart_every=1)), "detected"),
+        "one-stage": (r(base, stages=r(base.stages, beta_final=None)), "detected"),
         "w=tip": (r(base, loss=r(base.loss, weight="tip")), "detected"),
         "binary": (r(base, loss=r(base.loss, target="binary")), "detected"),
         "no-care": (r(base, loss=r(base.loss, uncertain_beyond=None)), "detected"),
-        "no-prior": (r(base, prior_per_rad2=0.0, prior_per_mm2=0.0), "detected"),
-        "warm-both": (r(base, warm_skips_first_stage=False), "detected"),
+        "no-prior": (r(base, tracking=r(base.tracking, prior_per_rad2=0.0, prior_per_mm2=0.0)), "detected"),
+        "warm-both": (r(base, stages=r(base.stages, warm_skips_first_stage=False)), "detected"),
         "truth-tips": (base, "truth"),
     }
     return table[name]
@@ -90,7 +90,7 @@ def run_fit(mesh_arrays, cams, frames, settings, compiled: set):
     """
     compile_s = 0.0
     if settings not in compiled:
-        k = min(int(frames.valid.shape[0]), settings.chunk * settings.lanes)
+        k = min(int(frames.valid.shape[0]), settings.tracking.restart_every)
         head = jax.tree.map(lambda x: x[:k], frames)
         t0 = time.perf_counter()
         jax.block_until_ready(fit.fit_sequence(mesh_arrays, cams, head, settings).loss)
@@ -148,20 +148,17 @@ def main(argv=None) -> int:
             rig = C.load_session_rig(truth)
             cams = rig.stacked(C.VIEWS)
             mesh = builtin(digit)
-            ma = losses.MeshArrays.from_mesh(mesh)
+            ma = MeshArrays.from_mesh(mesh)
             cache, fitted = {}, {}
             for name in variants:
                 settings, source = variant(name, base)
                 key = (settings.loss, settings.silhouette, source)
                 if key not in cache:
                     t0 = time.perf_counter()
-                    targets = C.build_targets(truth, rig, mesh, settings.loss, settings.silhouette.sigma,
-                                              settings.silhouette.window, source)
-                    t1 = time.perf_counter()
-                    frames = C.init_frames(targets, rig, ma, settings)
+                    frames, ok, tip_px_error = C.build_frames(truth, rig, mesh, ma, settings, source)
                     jax.block_until_ready(frames.init.rotvec)
-                    cache[key] = (targets, frames, (t1 - t0) / n_frames)
-                targets, frames, prep_s = cache[key]
+                    cache[key] = (frames, ok, tip_px_error, (time.perf_counter() - t0) / n_frames)
+                frames, good, tip_px_error, prep_s = cache[key]
                 if name == "smoothed" and key in fitted:
                     out, fit_s, compile_s = fitted[key]
                 else:
@@ -170,12 +167,13 @@ def main(argv=None) -> int:
                 tip_e, rot_e = C.pose_errors(out.pose, truth, mesh)
                 steps = np.asarray(out.steps)
                 res = np.asarray(out.result)
-                usable = (res == 0) | np.isin(res, MAXED)
-                good = targets.ok
+                usable = np.asarray(out.usable)
                 if name == "smoothed":
                     R = np.asarray(out.pose.rotation, np.float64)
                     tips = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + np.asarray(out.pose.translation)
-                    R_s, tips_s, _ = smooth.smooth_poses(R, tips, good & usable)
+                    use = good & usable
+                    h = smooth.choose_half_window(tips, use)
+                    R_s, tips_s = smooth.smooth_rotations(R, use, h), smooth.smooth_track(tips, use, h)
                     tip_e = np.linalg.norm(tips_s - truth.tip, axis=1)
                     rot_e = C.rotation_error_deg(R_s, truth.rotation)
                 row = dict(
@@ -186,7 +184,7 @@ def main(argv=None) -> int:
                     n=int(good.sum()),
                     no_tip=int(np.sum(~good)), warm=float(np.asarray(out.warm)[good].mean()),
                     fps=n_frames / fit_s, compile_s=compile_s, prep_ms=1e3 * prep_s,
-                    tip2d=np.nanmedian(targets.tip_px_error), nan=int(np.sum(~np.isfinite(np.asarray(out.loss)))),
+                    tip2d=np.nanmedian(tip_px_error), nan=int(np.sum(~np.isfinite(np.asarray(out.loss)))),
                     tip_all=tip_e[good], rot_all=rot_e[good], steps_all=steps[good], fit_s=fit_s, frames=n_frames,
                 )
                 rows.append(row)

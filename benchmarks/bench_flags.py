@@ -2,7 +2,7 @@
 
 Labels noisy synthetic sessions (all four hand/digit combinations, with the default and with
 harsher mask noise) with every threshold switched off, then replays
-:func:`autolabel.label.judge_track` (fit checks → smoothing → label check) over a grid of
+:func:`autolabel.quality.judge_track` (fit checks → smoothing → label check) over a grid of
 thresholds, on the same chunks and context as :func:`~autolabel.label.label_sessions`.
 
 A frame is *bad* when its label, the tip its row carries (the smoothed track at that frame;
@@ -38,7 +38,9 @@ import numpy as np
 
 from autolabel import synth
 from autolabel.datasets import load
-from autolabel.label import LabelSettings, QualitySettings, judge_track, label_sessions
+from autolabel.fit import USABLE_RESULTS
+from autolabel.label import LabelSettings, label_sessions
+from autolabel.quality import QualitySettings, judge_track
 
 BAD_MM = 5.0
 OFF = QualitySettings(min_iou=0.0, max_tip_error_px=np.inf, max_jump_mm=np.inf, max_trend_ratio=np.inf,
@@ -96,6 +98,7 @@ def main() -> None:
             own = np.zeros(hi - lo, bool)
             own[start - lo : start - lo + base.chunk] = True
             tracks.append((rows[lo:hi], own))
+    failures = ["" if r in USABLE_RESULTS else r for r in d["result"]]
     ious = np.stack([d["iou_rear"], d["iou_top"]], axis=1)
     tip_err = np.stack([d["tip_error_2d_rear"], d["tip_error_2d_top"]], axis=1)
 
@@ -105,7 +108,7 @@ def main() -> None:
         labels = np.full((len(fitted), 3), np.nan)
         sigma = np.full(len(fitted), np.nan)
         for rows, own in tracks:
-            v = judge_track(d["tip_fit"][rows], fitted[rows], list(d["result"][rows]), ious[rows], tip_err[rows],
+            v = judge_track(d["tip_fit"][rows], fitted[rows], [failures[i] for i in rows], ious[rows], tip_err[rows],
                             q, base.smooth)
             acc = v.accepted
             w = rows[own]

@@ -53,8 +53,8 @@ def _ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
 
 
 def _error_line(proc: subprocess.CompletedProcess) -> str:
-    """The single error line of a failed command (exit status 2, no traceback)."""
-    assert proc.returncode == 2, f"exit {proc.returncode}\nstderr:\n{proc.stderr}"
+    """The single error line of a failed command (exit status 1: bad input; no traceback)."""
+    assert proc.returncode == 1, f"exit {proc.returncode}\nstderr:\n{proc.stderr}"
     assert "Traceback" not in proc.stderr, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stderr
@@ -167,7 +167,7 @@ def test_killed_run_keeps_whole_chunks_and_resumes(session, labelled, tmp_path):
 # ----------------------------------------------------------------------------- errors
 
 
-def test_missing_rig_json_exits_2(session, tmp_path):
+def test_missing_rig_json_exits_1(session, tmp_path):
     bare = tmp_path / "bare"
     (bare / "views" / "rear").mkdir(parents=True)
     (bare / "views" / "top").mkdir(parents=True)
@@ -176,7 +176,7 @@ def test_missing_rig_json_exits_2(session, tmp_path):
     assert not (tmp_path / "o.parquet").exists()
 
 
-def test_existing_output_without_resume_exits_2(session, labelled):
+def test_existing_output_without_resume_exits_1(session, labelled):
     out, _ = labelled
     before = {p.name: _sha(p) for p in out.iterdir() if p.is_file()}
     line = _error_line(autolabel("label", session.path, "--out", out, "--chunk", CHUNK))
@@ -184,7 +184,7 @@ def test_existing_output_without_resume_exits_2(session, labelled):
     assert {p.name: _sha(p) for p in out.iterdir() if p.is_file()} == before
 
 
-def test_mesh_without_tip_vertex_exits_2(session, tmp_path):
+def test_mesh_without_tip_vertex_exits_1(session, tmp_path):
     mesh = tmp_path / "phalanx.ply"
     line = _error_line(autolabel("label", session.path, "--out", tmp_path / "o.parquet", "--mesh", mesh))
     assert str(mesh) in line and "--tip-vertex" in line
@@ -198,8 +198,21 @@ def test_chunk_must_be_positive(session, tmp_path):
 
 
 def test_bad_usage_exits_2():
-    proc = autolabel("label")  # no session, no --out
+    proc = autolabel("label")  # no session, no --out: a usage error, not bad input
     assert proc.returncode == 2 and "usage" in proc.stderr
+
+
+def test_a_bug_is_not_reported_as_bad_input(monkeypatch):
+    # A ValueError from deep inside (a JAX shape error, say) is a bug: it keeps its traceback
+    # instead of becoming a one-line "bad input" message.
+    from autolabel import cli, preprocess
+
+    def broken(*args, **kwargs):
+        raise ValueError("Incompatible shapes for broadcasting: (3,) and (4,)")
+
+    monkeypatch.setattr(preprocess, "preprocess_session", broken)
+    with pytest.raises(ValueError, match="Incompatible shapes"):
+        cli.main(["preprocess", "somewhere"])
 
 
 # ----------------------------------------------------------------------------- help

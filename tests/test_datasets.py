@@ -18,10 +18,11 @@ import pytest
 
 import autolabel
 from autolabel.datasets import (
-    CLASS_NAMES, IMAGE_STRUCT, MANIFEST, SCHEMA, DatasetError, DatasetWriter, export_npz,
-    export_parquet, iter_batches, load, make_row, metadata, mixup, mixup_pairs, part_name,
-    read_table, rows_to_table,
+    CLASS_NAMES, SCHEMA, DatasetError, DatasetWriter, export_npz, export_parquet, iter_batches, load, make_row,
+    metadata, mixup, mixup_pairs, read_table,
 )
+from autolabel.datasets._schema import IMAGE_STRUCT, rows_to_table
+from autolabel.datasets._writer import MANIFEST, part_name
 
 SIZE = 24  # view images are SIZE x SIZE px
 META = {

@@ -1,12 +1,13 @@
 """Pose fits recover known poses from independently drawn masks.
 
 Ground truth: synthetic sessions whose masks are drawn by OpenCV polygon fill. The
-realistic path is the one tested: full-finger masks → ``tips.detect_tips`` (2D tips,
-refined distal masks, θ) → ``losses.prepare_view`` → ``fit.geometric_init`` →
-``fit.fit_sequence``. A second path builds the targets from the truth itself (distal masks,
-projected tip vertex) as a sanity check of the fitter alone.
+realistic path is the one tested, through the labelling's own front end: full-finger masks →
+``targets.prepare_frame`` (2D tips, refined distal masks, θ) → ``targets.frame_targets``
+(targets, geometric starts) → ``fit.fit_sequence``. A second path hands ``frame_targets``
+what a perfect front end would find (the true distal masks, the projected tip vertex), as a
+check of the fitter alone.
 
-Everything is fitted once per module (two compilations: ``chunk=8`` and ``chunk=1``); the
+Everything is fitted once per module (two compilations: runs of 8 frames and of 1); the
 tests only read the results.
 """
 
@@ -21,14 +22,15 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from autolabel import fit, losses, synth, tips
-from autolabel.meshes import builtin
+from autolabel import fit, synth, tips
+from autolabel.conventions import VIEWS
+from autolabel.losses import FitProblem
+from autolabel.meshes import MeshArrays, builtin
 from autolabel.rig import load_rig
+from autolabel.targets import frame_targets, prepare_frame
 
-VIEWS = ("rear", "top")
-SETTINGS = fit.FitSettings(chunk=8)
-COLD = dataclasses.replace(SETTINGS, chunk=1)
-DEFAULT_AXIS = np.array([0.0, 1.0, 0.0])
+SETTINGS = fit.FitSettings(tracking=fit.TrackingSettings(restart_every=8))
+COLD = dataclasses.replace(SETTINGS, tracking=fit.TrackingSettings(restart_every=1))
 ONE_VIEW_FRAME = 4  # its top mask is wiped: a tip in the rear view only
 
 
@@ -43,40 +45,17 @@ def tip_error_mm(pose, truth, mesh):
 
 
 def build_frames(truth, rig, mesh, arrays, source):
-    """FrameTargets of a session, from detected tips (realistic) or from the truth."""
-    n = len(truth.stems)
-    views, tips_uv, axes_uv, ok, reasons = [], np.zeros((n, 2, 2)), np.zeros((n, 2, 2)), np.zeros(n, bool), []
+    """FrameTargets of a session, through the labelling's own front end or from the truth."""
+    preps = []
     for i, stem in enumerate(truth.stems):
-        masks = {v: cv2.imread(str(truth.path / "masks" / v / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0 for v in VIEWS}
-        per_view, found = [], []
         if source == "detected":
-            res, _ = tips.detect_tips(masks, rig, truth.hand, truth.digit, mesh.length_mm)
-            reasons.append({v: res[v].reason for v in VIEWS})
-            for j, v in enumerate(VIEWS):
-                r = res[v]
-                found.append(r.ok)
-                if r.ok:
-                    tips_uv[i, j], axes_uv[i, j] = r.tip_uv, r.axis_uv
-                per_view.append(losses.prepare_view(
-                    r.refined, r.tip_uv if r.ok else None, r.theta_px if r.ok else 40.0,
-                    SETTINGS.silhouette.window, SETTINGS.loss, SETTINGS.silhouette.sigma, full_mask=r.mask))
+            masks = {v: cv2.imread(str(truth.path / "masks" / v / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0
+                     for v in VIEWS}
+            preps.append(prepare_frame(stem, masks, rig, truth.hand, truth.digit, mesh))
         else:
-            for j, v in enumerate(VIEWS):
-                m = truth.distal_mask[i, j]
-                found.append(bool(truth.present[i]))
-                tip = truth.tip_2d[i, j] if truth.present[i] else None
-                if tip is not None:
-                    c, a = tips.principal_axis(m)
-                    tips_uv[i, j], axes_uv[i, j] = tip, a if a @ (tip - c) >= 0 else -a
-                theta = tips.default_theta(rig[v], mesh.length_mm, tip_mm=truth.tip[i]) if tip is not None else 40.0
-                per_view.append(losses.prepare_view(m, tip, theta, SETTINGS.silhouette.window, SETTINGS.loss,
-                                                    SETTINGS.silhouette.sigma))
-        ok[i] = all(found)
-        views.append(fit.stack(per_view))
-    views = fit.stack(views)
-    init = fit.geometric_init(arrays, [rig[v] for v in VIEWS], rig.stacked(VIEWS), views, tips_uv, axes_uv, ok,
-                              DEFAULT_AXIS, SETTINGS)
-    return fit.FrameTargets(views, init, jnp.asarray(ok)), ok, reasons
+            preps.append(synth.truth_prep(truth, i, rig, mesh))
+    frames = frame_targets(preps, rig, truth.hand, truth.digit, arrays, SETTINGS)
+    return frames, np.array([not p.reason for p in preps]), [p.reason for p in preps]
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +70,7 @@ def runs(tmp_path_factory):
     for name, truth in (("right-index", ri), ("left-thumb", lt)):
         rig = load_rig(truth.path / "rig.json")
         mesh = builtin(truth.digit)
-        arrays = losses.MeshArrays.from_mesh(mesh)
+        arrays = MeshArrays.from_mesh(mesh)
         cams = rig.stacked(VIEWS)
         for source in ("detected", "truth"):
             frames, ok, reasons = build_frames(truth, rig, mesh, arrays, source)
@@ -106,7 +85,7 @@ def runs(tmp_path_factory):
     d = out[("right-index", "detected")]
     pick = jnp.array([0, ONE_VIEW_FRAME])
     hopeless = jax.tree.map(lambda x: x[pick], d["frames"])
-    hopeless = fit.FrameTargets(hopeless.views, hopeless.init, jnp.ones(2, bool))
+    hopeless = fit.FrameTargets(hopeless.views, hopeless.init, jnp.ones(2, bool), hopeless.init_loss)
     out["hopeless"] = jax.device_get(fit.fit_sequence(d["arrays"], d["cams"], hopeless, COLD))
     return out
 
@@ -162,35 +141,43 @@ def test_nothing_is_nan(runs):
 def test_hopeless_frames_are_recorded_failures(runs):
     r = runs[("right-index", "detected")]
     reasons, ok, out = r["reasons"], r["ok"], r["out"]
-    assert reasons[0] == {"rear": "no finger", "top": "no finger"}
-    assert reasons[ONE_VIEW_FRAME]["rear"] == "" and reasons[ONE_VIEW_FRAME]["top"] == "no finger"
+    assert reasons[0] == "no finger"
+    assert reasons[ONE_VIEW_FRAME] == "finger in one view only (top empty)"
     assert not ok[0] and not ok[ONE_VIEW_FRAME] and ok.sum() == len(ok) - 2
     for i in (0, ONE_VIEW_FRAME):
         assert int(out.result[i]) == -1 and fit.result_name(int(out.result[i])) == "not_fitted"
-        assert int(out.steps[i]) == 0
-    # Forced through the solver anyway: no exception, and each is a failure code or finite.
+        assert int(out.steps[i]) == 0 and not bool(out.usable[i])
+    # Forced through the solver anyway: no exception, and a pose is usable only when its
+    # outcome is a usable one and everything about it is finite.
     h = runs["hopeless"]
+    usable_codes = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS]
     for i in range(2):
-        code = int(h.result[i])
         finite = all(np.all(np.isfinite(np.asarray(x))) for x in (h.loss[i], h.pose.rotvec[i], h.pose.translation[i]))
-        assert code != 0 or finite
-        assert fit.result_name(code)
+        assert bool(h.usable[i]) == (int(h.result[i]) in usable_codes and finite)
+    assert np.array_equal(np.asarray(out.usable), ok)  # every fitted frame of this session is usable
 
 
 def test_result_name():
     assert fit.result_name(0) == "successful"
     assert fit.result_name(-1) == "not_fitted"
-    names = {fit.result_name(c) for c in range(1, 10)}
-    assert any("max_steps" in n for n in names)
-    assert fit.result_name(12345) == "code_12345"
+    assert fit.result_name(1) == "max_steps_reached"
+    assert fit.result_name(len(fit.RESULT_NAMES)) == "other_failure"
+
+
+def test_result_codes_follow_optimistix_outcomes():
+    for k, name in enumerate(fit.RESULT_NAMES):
+        assert int(fit._result_code(getattr(optx.RESULTS, name))) == k
+        assert bool(fit._usable(jnp.asarray(k))) == (name in fit.USABLE_RESULTS)
 
 
 def test_settings_reject_unknown_solver():
-    with pytest.raises(ValueError):
-        fit.FitSettings(solver="adam")
-    assert len(fit.FitSettings(beta_final=None).stages()) == 1
-    first, second = fit.FitSettings(beta_final=0.0).stages()
-    assert second[0].beta == 0.0 and first[0].beta == fit.FitSettings().loss.beta
+    from autolabel.errors import SettingsError
+
+    with pytest.raises(SettingsError):
+        fit.SolverSettings(method="adam")
+    assert len(fit.FitSettings(stages=fit.StageSettings(beta_final=None)).stage_losses()) == 1
+    first, second = fit.FitSettings(stages=fit.StageSettings(beta_final=0.0)).stage_losses()
+    assert second.beta == 0.0 and first.beta == fit.FitSettings().loss.beta
 
 
 def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
@@ -217,12 +204,13 @@ def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
 
 def test_reported_loss_is_the_final_stage_loss_at_the_pose(runs):
     # The loss comes from the solver's last residuals; it must be the loss (5) at the pose.
-    loss_settings, sil = SETTINGS.stages()[-1]
+    loss_settings = SETTINGS.stage_losses()[-1]
     for key in (("right-index", "detected"), ("left-thumb", "detected")):
         r = runs[key]
         for i in np.flatnonzero(r["ok"]):
             pose = jax.tree.map(lambda x: jnp.asarray(x[i]), r["out"].pose)
             views = jax.tree.map(lambda x: x[i], r["frames"].views)
-            expected = float(losses.total_loss(pose, r["arrays"], r["cams"], views, sil, loss_settings))
+            problem = FitProblem(r["arrays"], r["cams"], views, loss_settings, SETTINGS.silhouette)
+            expected = float(problem.loss(pose))
             got = float(r["out"].loss[i])
             assert abs(got - expected) <= 1e-3 * expected + 1e-3, (key, i, got, expected)

@@ -5,7 +5,7 @@ rasterizer); the projected mesh and tip vertex come from ``cv2.projectPoints``; 
 silhouette over the whole 256² view is the dense SoftRas formula
 (``soft_silhouette_reference``) rendered tile by tile. The equations are then evaluated
 pixel by pixel in NumPy, with the weight map of eq. (2) written out here, and compared with
-:func:`autolabel.losses.total_loss`, which renders only a window (fast tiled path) and
+:meth:`autolabel.losses.FitProblem.loss`, which renders only a window (fast tiled path) and
 carries the rest as a constant.
 """
 
@@ -17,13 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from autolabel.conventions import VIEWS
 from autolabel import losses, synth
 from autolabel.fit import stack
 from autolabel.meshes import builtin
+from autolabel.meshes import MeshArrays
 from autolabel.rasterizer import Pose, SilhouetteSettings, so3_log, soft_silhouette_reference
 from autolabel.rig import load_rig
 
-VIEWS = ("rear", "top")
 FRAME = 2
 THETAS = (45.0, 38.0)
 TIP_OFFSETS = np.array([[1.5, -1.0], [0.7, 2.0]])  # detected tips are never exact
@@ -39,7 +40,7 @@ def scene(tmp_path_factory):
     dR = cv2.Rodrigues(POSE_OFFSET[0])[0]
     R_off = dR @ R  # a pose off the truth, so that every term is substantial
     t_off = t + POSE_OFFSET[1]
-    return dict(truth=truth, rig=rig, mesh=mesh, arrays=losses.MeshArrays.from_mesh(mesh),
+    return dict(truth=truth, rig=rig, mesh=mesh, arrays=MeshArrays.from_mesh(mesh),
                 masks=truth.distal_mask[FRAME], tips=truth.tip_2d[FRAME] + TIP_OFFSETS, R=R_off, t=t_off)
 
 
@@ -102,8 +103,9 @@ def ours(scene, views, settings, window):
     pose = Pose(so3_log(jnp.asarray(scene["R"], jnp.float32)), jnp.asarray(scene["t"], jnp.float32))
     cams = scene["rig"].stacked(VIEWS)
     sil = SilhouetteSettings(window=window)
-    L = float(losses.total_loss(pose, scene["arrays"], cams, views, sil, settings))
-    T = losses.loss_terms(pose, scene["arrays"], cams, views, sil, settings)
+    problem = losses.FitProblem(scene["arrays"], cams, views, settings, sil)
+    L = float(problem.loss(pose))
+    T = problem.terms(pose)
     return L, np.stack([np.asarray(T["silhouette"]), np.asarray(T["dist"]), np.asarray(T["tips"])], axis=1)
 
 
@@ -328,11 +330,12 @@ def test_residuals_are_finite_for_an_empty_mask(scene):
     pose = Pose(so3_log(jnp.asarray(scene["R"], jnp.float32)), jnp.asarray(scene["t"], jnp.float32))
     cams = scene["rig"].stacked(VIEWS)
     sil = SilhouetteSettings()
-    f = lambda d: losses.residuals(pose.retract(d), scene["arrays"], cams, views, sil, settings)  # noqa: E731
+    problem = losses.FitProblem(scene["arrays"], cams, views, settings, sil)
+    f = lambda d: problem.residuals(pose.retract(d))  # noqa: E731
     r = f(jnp.zeros(6))
     J = jax.jacfwd(f)(jnp.zeros(6))
     assert np.all(np.isfinite(np.asarray(r))) and np.all(np.isfinite(np.asarray(J)))
-    assert np.isfinite(float(losses.total_loss(pose, scene["arrays"], cams, views, sil, settings)))
+    assert np.isfinite(float(problem.loss(pose)))
 
 
 def test_prepare_view_validates_shapes():

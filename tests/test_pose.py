@@ -178,3 +178,46 @@ def test_retract_zero_is_identity_and_differentiable():
     np.testing.assert_allclose(J[..., 3:], np.broadcast_to(np.eye(3), (9, 3, 3)), atol=1e-5)
     Jp = np.asarray(jax.jit(jax.jacfwd(lambda d: pose.retract(d, pivot).apply(pivot[None])))(jnp.zeros(6, jnp.float32)))
     np.testing.assert_allclose(Jp[0, :, :3], 0.0, atol=1e-4)
+
+
+def _random_pose(rng):
+    return Pose(jnp.asarray(rng.normal(size=3), jnp.float32), jnp.asarray(rng.normal(size=3) * 20, jnp.float32))
+
+
+def _matrix(pose):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(np.asarray(pose.rotvec, np.float64))[0], np.asarray(pose.translation)
+    return T
+
+
+def test_apply_takes_one_point_or_a_cloud():
+    rng = np.random.default_rng(13)
+    pose = _random_pose(rng)
+    x = jnp.asarray(rng.normal(size=3) * 10, jnp.float32)
+    one = pose.apply(x)
+    assert one.shape == (3,)
+    np.testing.assert_allclose(np.asarray(one), np.asarray(pose.apply(x[None]))[0], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(one), _matrix(pose)[:3] @ np.append(np.asarray(x, np.float64), 1), atol=1e-3)
+    batched = Pose(jnp.stack([pose.rotvec, -pose.rotvec]), jnp.stack([pose.translation, 0 * pose.translation]))
+    assert batched.apply(x).shape == (2, 3)  # a point through a batch of poses
+
+
+def test_compose_inverse_and_matmul_are_rigid_motions():
+    rng = np.random.default_rng(14)
+    a, b = _random_pose(rng), _random_pose(rng)
+    ab = a @ b
+    np.testing.assert_allclose(_matrix(ab), _matrix(a) @ _matrix(b), atol=2e-4)
+    np.testing.assert_allclose(_matrix(a.inverse()), np.linalg.inv(_matrix(a)), atol=2e-4)
+    x = jnp.asarray(rng.normal(size=(4, 3)) * 10, jnp.float32)
+    np.testing.assert_allclose(np.asarray(ab.apply(x)), np.asarray(a.apply(b.apply(x))), atol=1e-3)
+    np.testing.assert_allclose(np.asarray((a.inverse() @ a).apply(x)), np.asarray(x), atol=1e-3)
+
+
+def test_exp_and_log_are_inverse_charts():
+    rng = np.random.default_rng(15)
+    v = jnp.asarray(np.concatenate([rng.normal(size=3) * 0.7, rng.normal(size=3) * 5]), jnp.float32)
+    pose = Pose.exp(v)
+    np.testing.assert_allclose(np.asarray(pose.log()), np.asarray(v), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(pose.rotation), cv2.Rodrigues(np.asarray(v[:3], np.float64))[0], atol=1e-5)
+    # The chart is the decoupled SO(3) × R³ one: the translation is taken as it is.
+    np.testing.assert_allclose(np.asarray(pose.translation), np.asarray(v[3:]))

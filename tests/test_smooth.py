@@ -87,10 +87,11 @@ def test_rotations_constant_rate_kept_and_noise_reduced():
 def test_disabled_and_too_short_tracks_pass_through():
     _, y = _track(10, noise=1.0)
     R = np.broadcast_to(np.eye(3), (10, 3, 3)).copy()
-    Rs, ts, h = smooth.smooth_poses(R, y, np.ones(10, bool), smooth.SmoothSettings(half_windows=(0,)))
-    assert h == 0 and np.array_equal(ts, y) and np.array_equal(Rs, R)
-    _, _, h = smooth.smooth_poses(R[:3], y[:3], np.ones(3, bool))  # no 4th difference: no σ
+    ok = np.ones(10, bool)
+    h = smooth.choose_half_window(y, ok, smooth.SmoothSettings(half_windows=(0,)))
     assert h == 0
+    assert np.array_equal(smooth.smooth_track(y, ok, h), y) and np.array_equal(smooth.smooth_rotations(R, ok, h), R)
+    assert smooth.choose_half_window(y[:3], ok[:3]) == 0  # no 4th difference: no σ
 
 
 def test_noise_gain_is_the_closed_form_and_predicts_the_smoothed_error():

@@ -9,7 +9,8 @@ and ``polars.read_parquet(dir + "/*.parquet")`` read as one table (layout in
 Array layouts (``rotation`` (N, 3, 3), ``tip_2d`` (N, 2, 2) [rear, top], ...) are in
 :mod:`autolabel.datasets._reader`; mixed two-finger samples in :mod:`autolabel.datasets._mixup`.
 
-Imports nothing of ``autolabel`` but its version, so trainers can use it without JAX.
+Imports nothing of ``autolabel`` but its version, conventions and errors, so trainers can use
+it without JAX.
 
 Example
 -------
@@ -21,45 +22,14 @@ Example
 (1, 3)
 """
 
-from ._export import IMAGE_COLUMNS, export_npz, export_parquet
+from ..errors import DatasetError
+from ._export import export_npz, export_parquet
 from ._mixup import mixup, mixup_pairs
-from ._reader import (
-    dataset_root,
-    iter_batches,
-    label_to_class,
-    load,
-    metadata,
-    part_files,
-    raw_metadata,
-    read_table,
-    table_to_arrays,
-)
-from ._schema import (
-    CLASS_NAMES,
-    COLUMNS,
-    DIGITS,
-    FORMAT,
-    HANDS,
-    IMAGE_STRUCT,
-    NO_FINGER,
-    SCHEMA,
-    VIEWS,
-    DatasetError,
-    decode_metadata,
-    encode_metadata,
-    make_row,
-    mesh_metadata,
-    rows_to_table,
-    settings_fingerprint,
-)
-from ._writer import MANIFEST, MASKS_DIR, DatasetWriter, part_name, safe_name
+from ._reader import iter_batches, label_to_class, load, metadata, read_table
+from ._schema import CLASS_NAMES, SCHEMA, make_row, mesh_metadata
+from ._writer import DatasetWriter
 
 __all__ = [
-    "CLASS_NAMES", "COLUMNS", "DIGITS", "FORMAT", "HANDS", "IMAGE_COLUMNS", "IMAGE_STRUCT",
-    "MANIFEST", "MASKS_DIR", "NO_FINGER", "SCHEMA", "VIEWS",
-    "DatasetError", "DatasetWriter",
-    "dataset_root", "decode_metadata", "encode_metadata", "export_npz", "export_parquet",
-    "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata", "metadata",
-    "mixup", "mixup_pairs", "part_files", "part_name", "raw_metadata", "read_table",
-    "rows_to_table", "safe_name", "settings_fingerprint", "table_to_arrays",
+    "CLASS_NAMES", "SCHEMA", "DatasetError", "DatasetWriter", "export_npz", "export_parquet", "iter_batches",
+    "label_to_class", "load", "make_row", "mesh_metadata", "metadata", "mixup", "mixup_pairs", "read_table",
 ]

@@ -20,11 +20,9 @@ import pyarrow as pa
 
 from autolabel import __version__
 
+from ..conventions import DIGITS, HANDS, VIEWS
 from ..errors import DatasetError
 
-VIEWS = ("rear", "top")
-HANDS = ("left", "right")
-DIGITS = ("thumb", "index")
 NO_FINGER = "no_finger"
 CLASS_NAMES = (NO_FINGER, "thumb", "index")  # class id of a label = its position here
 FORMAT = "autolabel.dataset/1"

@@ -279,7 +279,7 @@ def phalanx_frame(
         y = np.asarray(nail_direction, float)
     y = y - (y @ x) * x
     if np.linalg.norm(y) < 1e-9:
-        raise ValueError("nail_direction is parallel to the phalanx axis")
+        raise MeshError("nail_direction is parallel to the phalanx axis")
     y = y / np.linalg.norm(y)
     return np.stack([x, y, np.cross(x, y)])
 

@@ -1,0 +1,134 @@
+"""Geometric initialisation: a start pose per frame from the two views' 2D tips and axes.
+
+The 2D tips of both views triangulate to the 3D tip (:func:`autolabel.geometry.triangulate`)
+and their image directions to the phalanx's 3D axis (:func:`autolabel.geometry.phalanx_axis`);
+where the views do not determine an axis, the hand and digit give a typical one
+(:func:`default_axis`). A phalanx's silhouettes barely tell its axis from the axis flipped,
+nor the nail side from the pad, so several hypotheses are built around that axis and its
+flip (:func:`hypotheses`), every frame's all scored by the first fit stage's loss in one
+compiled call, and the best kept.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .conventions import VIEWS
+from .fit import FitSettings
+from .geometry import phalanx_axis, triangulate
+from .losses import FitProblem, ViewTargets
+from .meshes import MeshArrays
+from .rasterizer import Camera, Pose
+from .rig import Rig
+
+__all__ = ["InitSettings", "default_axis", "geometric_init", "hypotheses"]
+
+
+@dataclass(frozen=True)
+class InitSettings:
+    """How start poses are chosen.
+
+    Attributes
+    ----------
+    rolls : roll hypotheses (rad, about the finger axis, from nail-up). A phalanx's
+        silhouettes barely tell nail from pad, and a nail-down hypothesis often scores as
+        well as the truth; fingers that work a touch screen face it with the pad, so the
+        defaults keep the nail within ±60° of up.
+    min_plane_angle_deg : the two views' planes through the tip and its image direction
+        must meet at least at this angle for their intersection to be taken as the axis
+        (3°: below that the axis swings with a pixel of noise).
+    hover_mm : height above the screen's centre of the start tip of frames whose tips do
+        not triangulate (they are not fitted; the pose only fills the row).
+    """
+
+    rolls: tuple[float, ...] = (-np.pi / 3, 0.0, np.pi / 3)
+    min_plane_angle_deg: float = 3.0
+    hover_mm: float = 15.0
+
+
+def default_axis(hand: str, digit: str) -> np.ndarray:
+    """The typical phalanx direction ``(3,)`` (unit, toward the tip) of a hand's digit.
+
+    An index finger reaches up the screen (``+y``); a thumb reaches across it from its
+    hand's side, at 45° (a left thumb toward ``+x``).
+    """
+    if digit == "index":
+        return np.array([0.0, 1.0, 0.0])
+    return np.array([1.0 if hand == "left" else -1.0, 1.0, 0.0]) / np.sqrt(2.0)
+
+
+def hypotheses(mesh_tip: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray, rolls) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate poses ``(R (K, 3, 3), t (K, 3))``: ``axis`` and its flip, each at every roll.
+
+    The mesh's ``+x`` goes along the axis, its ``+y`` (nail) starts toward the phone's
+    ``+z`` (``+y`` for an axis near ``z``), and the tip vertex sits on ``tip_mm``.
+    """
+    Rs = []
+    for d in (axis, -axis):
+        up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+        y = up - (up @ d) * d
+        y /= np.linalg.norm(y)
+        z = np.cross(d, y)
+        for r in rolls:
+            c, s = np.cos(r), np.sin(r)
+            Rs.append(np.stack([d, c * y + s * z, -s * y + c * z], axis=1))
+    R = np.stack(Rs)
+    return R, tip_mm[None] - R @ mesh_tip
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _best_hypotheses(mesh: MeshArrays, cameras: Camera, views: ViewTargets, R, t, settings: FitSettings):
+    """The best hypothesis of each frame and its loss, frames ``(N, ...)``, hypotheses ``(N, K)``."""
+    poses = Pose.from_matrix(R, t)
+    loss_settings = settings.stage_losses()[0]
+
+    def frame(v, pose_k):
+        problem = FitProblem(mesh, cameras, v, loss_settings, settings.silhouette)
+        return jax.vmap(problem.loss)(pose_k)
+
+    scores = jax.vmap(frame)(views, poses)
+    best = jnp.argmin(jnp.where(jnp.isfinite(scores), scores, jnp.inf), axis=1)
+    pick = lambda x: jnp.take_along_axis(x, best.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]  # noqa: E731
+    return jax.tree.map(pick, poses), pick(scores)
+
+
+def geometric_init(
+    mesh: MeshArrays, rig: Rig, views: ViewTargets, tips_uv: np.ndarray, axes_uv: np.ndarray, ok: np.ndarray,
+    axis: np.ndarray, fit: FitSettings = FitSettings(), settings: InitSettings = InitSettings(),
+) -> tuple[Pose, jax.Array]:
+    """Start poses ``(N,)`` and their first-stage losses ``(N,)``, the best hypothesis per frame.
+
+    Parameters
+    ----------
+    mesh : the phalanx.
+    rig : the cameras (views in :data:`~autolabel.conventions.VIEWS` order) and the phone.
+    views : stacked :class:`~autolabel.losses.ViewTargets` ``(N, V, ...)``.
+    tips_uv : ``(N, V, 2)`` 2D tips; axes_uv : ``(N, V, 2)`` unit image directions of the
+        phalanx, toward the tip.
+    ok : ``(N,)`` frames with every view's tip found.
+    axis : the axis used where the views do not determine one (:func:`default_axis`).
+    fit : the fit's settings (the hypotheses are scored with its first stage).
+    settings : :class:`InitSettings`.
+    """
+    cameras = [rig[v] for v in VIEWS]
+    mesh_tip = np.asarray(mesh.tip, np.float64)
+    fallback = rig.phone.screen_centre_mm + np.array([0.0, 0.0, settings.hover_mm])
+    Rs, ts = [], []
+    for i in range(len(ok)):
+        tip_mm, a = fallback, None
+        if ok[i]:
+            X, _ = triangulate(cameras, tips_uv[i])
+            if X is not None:
+                tip_mm = X
+                a = phalanx_axis(cameras, tips_uv[i], axes_uv[i], X, settings.min_plane_angle_deg)
+        R, t = hypotheses(mesh_tip, tip_mm, axis if a is None else a, settings.rolls)
+        Rs.append(R)
+        ts.append(t)
+    R = jnp.asarray(np.stack(Rs), jnp.float32)
+    t = jnp.asarray(np.stack(ts), jnp.float32)
+    return _best_hypotheses(mesh, rig.stacked(VIEWS), views, R, t, fit)

@@ -1,0 +1,213 @@
+"""Judging fits and labels: which frames of a track are accepted, and why the others are not.
+
+A frame's fit is checked on its own first (:func:`quality_reasons`: the solver's outcome,
+the fitted silhouettes' IoU with the masks, the projected tip against the detected 2D tip,
+an implausible jump), then against its neighbours (outliers from the local trend of the
+track). The fits that pass are smoothed in time (:mod:`autolabel.smooth`), and each smoothed
+label is checked for its expected error. :func:`judge_track` does all three over one track,
+as a pure function of the fits, so a benchmark can replay it with other thresholds.
+:func:`measure_fits` computes the per-view figures the checks need, in one compiled call.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .conventions import VIEWS
+from .losses import FitProblem, LossSettings, ViewTargets
+from .meshes import MeshArrays
+from .rasterizer import Camera, Pose, SilhouetteSettings
+from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
+
+__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "quality_reasons"]
+
+
+@dataclass(frozen=True)
+class QualitySettings:
+    """Thresholds that accept or reject a frame, in two steps.
+
+    First each fit is checked (``min_iou`` … ``min_trend_mm``); the fits that
+    pass are smoothed in time (:mod:`autolabel.smooth`), and each smoothed label is then
+    checked for its expected error (``max_label_sigma_mm``). Defaults from
+    ``benchmarks/bench_flags.py``, whose docstring gives the figures they reach. The fit
+    checks are loose on purpose, for gross failures only: every fit they remove costs its
+    neighbours' labels some smoothing, and on noisy sessions tighter ones made more labels
+    wrong than they caught.
+
+    Attributes:
+        min_iou: the fitted silhouette's IoU with the refined mask, in each view.
+        max_tip_error_px: distance between the projected 3D tip and the detected 2D tip.
+        max_jump_mm: a fitted tip farther than this from its fitted neighbours on both
+            sides (per frame at 30 fps, scaled by the session's fps) is an implausible jump;
+            a spike, not a fast motion, since a real motion stays near one neighbour.
+        max_trend_ratio, min_trend_mm: a fitted tip is an outlier when its distance from
+            the quadratic trend of its neighbours within ``trend_half_window`` frames
+            (leave-one-out; :func:`autolabel.smooth.trend_deviations`) exceeds
+            ``min_trend_mm`` and, standardized by its expected scatter, ``max_trend_ratio``
+            times the track's median. Relative, because fits of noisy masks scatter a few mm
+            without being outliers (their labels are what smoothing is for), while on clean
+            masks a 3 mm spike is one.
+        trend_half_window: neighbours each side for the trend.
+        max_label_sigma_mm: a label's expected 3D error, ``σ · sqrt(3 · Σ w²)``: the
+            track's fit scatter σ (per coordinate, :func:`autolabel.smooth.noise_sigma`
+            times ``SmoothSettings.sigma_factor``) through the smoother's weights ``w``
+            (:func:`autolabel.smooth.noise_gain`). High where the masks are poor and a
+            label rests on few fits: at a session's ends, beside rejected frames.
+    """
+
+    min_iou: float = 0.3
+    max_tip_error_px: float = 12.0
+    max_jump_mm: float = 30.0
+    max_trend_ratio: float = 5.0
+    min_trend_mm: float = 2.0
+    trend_half_window: int = 5
+    max_label_sigma_mm: float = 3.5
+
+
+@functools.partial(jax.jit, static_argnames=("silhouette",))
+def measure_fits(
+    poses: Pose, mesh: MeshArrays, cameras: Camera, views: ViewTargets, silhouette: SilhouetteSettings
+) -> tuple[jax.Array, jax.Array]:
+    """Each view's IoU of the fitted silhouette with its target, and the projected tips.
+
+    Parameters
+    ----------
+    poses : ``(N,)`` fitted poses.
+    mesh, cameras : the phalanx and the views' stacked cameras ``(V,)``.
+    views : the targets ``(N, V, ...)`` the poses were fitted to.
+    silhouette : rasterizer settings.
+
+    Returns
+    -------
+    (iou, tip_uv) : ``(N, V)`` IoU of the silhouette's 0.5 level set with the target's
+        (both over the fit's window), and ``(N, V, 2)`` the projected tip vertex (px).
+    """
+
+    def frame(pose, v):
+        A, tip_uv = FitProblem(mesh, cameras, v, LossSettings(), silhouette).render(pose)
+        a, b = A >= 0.5, v.mask >= 0.5
+        union = jnp.sum(a | b, axis=(-2, -1))
+        inter = jnp.sum(a & b, axis=(-2, -1))
+        return jnp.where(union > 0, inter / jnp.maximum(union, 1), 0.0), tip_uv
+
+    return jax.vmap(frame)(poses, views)
+
+
+def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
+    """Distance (mm) from each fitted tip ``(N, 3)`` to the nearer of its fitted neighbours.
+
+    Frames without a fitted neighbour, and unfitted frames, get 0.
+    """
+    out = np.zeros(len(tips))
+    idx = np.flatnonzero(fitted)
+    for k, i in enumerate(idx):
+        before = tips[idx[k - 1]] if k > 0 else None
+        after = tips[idx[k + 1]] if k + 1 < len(idx) else None
+        d = [np.linalg.norm(tips[i] - x) for x in (before, after) if x is not None]
+        out[i] = min(d) if d else 0.0
+    return out
+
+
+def quality_reasons(
+    failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
+) -> list[str]:
+    """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
+
+    Parameters
+    ----------
+    failure : the solver's outcome where it left no usable pose (``""`` where it did).
+    ious, tip_errors_px : per view, the fitted silhouette's IoU and the projected tip's
+        distance from the detected 2D tip.
+    jump_mm : :func:`neighbour_jumps`' figure.
+    q : the thresholds.
+    fps : the session's frame rate (the jump limit is per frame at 30 fps).
+    """
+    reasons = []
+    if failure:
+        reasons.append(f"solver: {failure}")
+    for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
+        if not value >= q.min_iou:
+            reasons.append(f"IoU {v} {value:.2f} < {q.min_iou}")
+        if not err <= q.max_tip_error_px:
+            reasons.append(f"tip error {v} {err:.1f} px > {q.max_tip_error_px}")
+    max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
+    if jump_mm > max_jump:
+        reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
+    return reasons
+
+
+@dataclass(frozen=True)
+class TrackJudgement:
+    """:func:`judge_track`'s verdict on a track of ``N`` consecutive frames.
+
+    Attributes:
+        reasons: per frame, why it is rejected (empty: accepted; unfitted frames: empty).
+        smoothed: ``(N,)`` the frames whose fits passed the fit checks and were smoothed.
+        tips: ``(N, 3)`` labels: the local polynomial of the ``smoothed`` frames, evaluated
+            at every frame (a rejected fit is replaced by what its neighbours predict),
+            each frame's own fit where there are too few neighbours or no smoothing.
+        half_window: the smoothing half-window chosen for the track.
+        label_sigma_mm: ``(N,)`` each label's expected 3D error (NaN where the track's
+            scatter can't be estimated).
+    """
+
+    reasons: list
+    smoothed: np.ndarray
+    tips: np.ndarray
+    half_window: int
+    label_sigma_mm: np.ndarray
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return self.smoothed & np.array([not r for r in self.reasons], bool)
+
+
+def judge_track(
+    tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
+    quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
+) -> TrackJudgement:
+    """Check each fit, smooth the ones that pass, check each label: pure, over one track.
+
+    Args:
+        tips: ``(N, 3)`` each frame's fitted tip (mm), consecutive frames.
+        fitted: ``(N,)`` frames with a fit (the others are ignored and get no reasons).
+        failures: per frame, the solver's outcome where it left no usable pose, else ``""``.
+        ious, tip_errors_px: ``(N, V)`` per view.
+    """
+    tips = np.asarray(tips, np.float64)
+    fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)
+    jumps = neighbour_jumps(tips, fitted)
+    reasons = [
+        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps)
+        if fitted[i] else [] for i in range(len(tips))
+    ]
+    use = fitted & np.array([not r for r in reasons], bool)
+    # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.
+    for _ in range(len(tips)):
+        trends, scale = trend_deviations(tips, use, quality.trend_half_window)
+        z = trends / scale
+        if not np.any(np.isfinite(z)):
+            break
+        median = float(np.nanmedian(z))
+        over = np.flatnonzero((z > quality.max_trend_ratio * median) & (trends > quality.min_trend_mm))  # NaN passes
+        if not len(over):
+            break
+        worst = over[np.argmax(z[over])]
+        reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
+        use[worst] = False
+    h = choose_half_window(tips, use, smooth)
+    labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)
+    sigma = smooth.sigma_factor * noise_sigma(tips, use)
+    label_sigma = np.where(fitted, sigma * np.sqrt(3.0 * noise_gain(use, h, smooth.order, fill=True)), np.nan)
+    for i in np.flatnonzero(use):
+        if label_sigma[i] > quality.max_label_sigma_mm:  # NaN (scatter unknown) passes
+            reasons[i].append(f"label uncertain: expected error {label_sigma[i]:.1f} mm > {quality.max_label_sigma_mm}")
+    return TrackJudgement(reasons, use, labels, h, label_sigma)
+
+

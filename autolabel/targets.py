@@ -1,0 +1,119 @@
+"""From masks to the fit's inputs: each frame's tips and refined masks, then its targets and start.
+
+:func:`prepare_frame` is the front end of one frame: it says whether both views show a
+finger, and finds each view's 2D tip and distal-phalanx mask (:func:`autolabel.tips.detect_tips`).
+:func:`frame_targets` turns a track of prepared frames into :class:`~autolabel.fit.FrameTargets`:
+per-view targets on the fit's windows (:func:`autolabel.losses.prepare_view`) and a start
+pose per frame (:func:`autolabel.init.geometric_init`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from .conventions import VIEWS
+from .fit import FitSettings, FrameTargets, stack
+from .init import InitSettings, default_axis, geometric_init
+from .losses import prepare_view
+from .meshes import Mesh, MeshArrays
+from .rig import Rig
+from .segment import is_no_finger
+from .tips import TipSettings, detect_tips
+
+__all__ = ["FramePrep", "frame_targets", "prepare_frame"]
+
+
+@dataclass
+class FramePrep:
+    """What the front end found for one frame (views in :data:`~autolabel.conventions.VIEWS` order).
+
+    Attributes
+    ----------
+    stem : the frame.
+    reason : why it cannot be fitted (``""``: it can).
+    label : the class of the frame: the digit, or ``"no_finger"``.
+    tips : ``(V, 2)`` 2D tips (px), NaN where not found.
+    axes : ``(V, 2)`` unit image directions of the distal phalanx, toward the tip.
+    refined : per view, the distal-phalanx mask ``(H, W)`` (empty list when not fitted).
+    full : per view, the cleaned whole-finger mask the tip was found on.
+    theta : ``(V,)`` the cut radii θ (px).
+    on_vertex : ``(V,)`` views whose tip is the projected tip vertex.
+    """
+
+    stem: str
+    reason: str = ""
+    label: str = ""
+    tips: np.ndarray = field(default_factory=lambda: np.full((len(VIEWS), 2), np.nan))
+    axes: np.ndarray = field(default_factory=lambda: np.tile([0.0, -1.0], (len(VIEWS), 1)))
+    refined: list = field(default_factory=list)
+    full: list = field(default_factory=list)
+    theta: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), 40.0))
+    on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
+
+
+def prepare_frame(
+    stem: str, masks: Mapping[str, np.ndarray], rig: Rig, hand: str, digit: str, mesh: Mesh,
+    settings: TipSettings = TipSettings(),
+) -> FramePrep:
+    """Segmentation checks and tip detection of one frame (no fitting).
+
+    Parameters
+    ----------
+    stem : the frame.
+    masks : view → ``(H, W)`` finger mask.
+    rig : the session's cameras.
+    hand, digit : whose finger.
+    mesh : the phalanx (its length sets the cut radius).
+    settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
+    """
+    prep = FramePrep(stem, label=digit)
+    empty = {v: is_no_finger(masks[v], settings.min_area_px) for v in VIEWS}
+    if all(empty.values()):
+        prep.reason, prep.label = "no finger", "no_finger"
+        return prep
+    if any(empty.values()):
+        prep.reason = "finger in one view only (" + ", ".join(v for v in VIEWS if empty[v]) + " empty)"
+        return prep
+    results, _ = detect_tips(masks, rig, hand, digit, mesh.length_mm, settings)
+    bad = [f"{v}: {r.reason}" for v, r in results.items() if not r.ok]
+    if bad:
+        prep.reason = "tip not found (" + "; ".join(bad) + ")"
+        return prep
+    for j, v in enumerate(VIEWS):
+        r = results[v]
+        prep.tips[j] = r.tip_uv
+        prep.axes[j] = r.axis_uv
+        prep.theta[j] = r.theta_px
+        prep.on_vertex[j] = r.on_vertex
+        prep.refined.append(r.refined)
+        prep.full.append(r.mask)
+    return prep
+
+
+def frame_targets(
+    preps: Sequence[FramePrep], rig: Rig, hand: str, digit: str, mesh: MeshArrays,
+    fit: FitSettings = FitSettings(), init: InitSettings = InitSettings(),
+) -> FrameTargets:
+    """The fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity."""
+    sil = fit.silhouette
+    views = []
+    for p in preps:
+        per_view = []
+        for j, v in enumerate(VIEWS):
+            w, h = rig[v].image_size
+            m = p.refined[j] if p.refined else np.zeros((h, w), bool)
+            per_view.append(prepare_view(
+                m, p.tips[j] if not p.reason else None, float(p.theta[j]), sil.window, fit.loss, sil.sigma,
+                full_mask=p.full[j] if p.full else None, tip_on_vertex=bool(p.on_vertex[j])))
+        views.append(stack(per_view))
+    views = stack(views)
+    ok = np.array([not p.reason for p in preps])
+    tips_uv = np.stack([p.tips for p in preps])
+    axes_uv = np.stack([p.axes for p in preps])
+    start, start_loss = geometric_init(mesh, rig, views, tips_uv, axes_uv, ok,
+                                       default_axis(hand, digit), fit, init)
+    return FrameTargets(views, start, jnp.asarray(ok), start_loss)

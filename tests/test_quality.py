@@ -1,0 +1,84 @@
+"""Judging a track: fit checks, smoothing, the label check (pure functions, no fitting).
+
+Ground truth: smooth synthetic motions with white noise of known σ, so the expected label
+error has a closed form to check against (Monte Carlo).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from autolabel.quality import QualitySettings, judge_track, quality_reasons
+from autolabel.smooth import SmoothSettings
+
+
+def _judge(tips, q=None, sigma_factor=1.0, fitted=None):
+    n = len(tips)
+    fitted = np.ones(n, bool) if fitted is None else fitted
+    return judge_track(tips, fitted, [""] * n, np.full((n, 2), 0.9), np.full((n, 2), 1.0),
+                       q or QualitySettings(), SmoothSettings(sigma_factor=sigma_factor))
+
+
+def _motion(n=40):
+    t = np.arange(n, dtype=np.float64)
+    return np.stack([20 + 8 * np.sin(t / 7.0), -30 + 4 * np.cos(t / 5.0), 150 + 0.01 * t**2], axis=1)
+
+
+def test_judge_track_predicts_the_label_error():
+    # White fit noise of σ = 1 mm per coordinate: the labels' RMS error matches their
+    # predicted error σ·sqrt(3·Σw²) (σ estimated from each track), middle and ends alike.
+    truth = _motion()
+    errs, sigmas = [], []
+    for seed in range(150):
+        v = _judge(truth + np.random.default_rng(seed).normal(0, 1.0, truth.shape))
+        errs.append(np.sum((v.tips - truth) ** 2, axis=1))
+        sigmas.append(v.label_sigma_mm)
+    rms, predicted = np.sqrt(np.mean(errs, axis=0)), np.sqrt(np.mean(np.square(sigmas), axis=0))
+    np.testing.assert_allclose(predicted, rms, rtol=0.2)
+    assert rms[[0, -1]].min() > 1.4 * rms[15:25].max()  # one-sided fits at the ends: larger errors
+    assert np.sqrt(np.mean(errs)) < 0.75 * np.sqrt(3.0)  # smoothing beat the raw fits
+
+
+def test_judge_track_rejects_a_spike_and_uncertain_labels():
+    truth = _motion()
+    tips = truth + np.random.default_rng(7).normal(0, 1.0, truth.shape)
+    tips[20] += [0.0, 15.0, 0.0]
+    fitted = np.ones(len(tips), bool)
+    fitted[30] = False
+    v = _judge(tips, fitted=fitted)
+    assert not v.accepted[20] and not v.smoothed[20]
+    assert any("off trend" in r or "jump" in r for r in v.reasons[20])
+    assert np.linalg.norm(v.tips[20] - truth[20]) < 3.0  # its label: what its neighbours predict
+    assert np.linalg.norm(v.tips[19] - truth[19]) < 3.0  # the spike did not drag its neighbours
+    assert not v.accepted[30] and v.reasons[30] == []  # unfitted: judged elsewhere
+    assert v.accepted[[5, 10, 15, 25]].all()
+    # A label threshold between the middle's expected error and the ends': the ends go.
+    mid, end = np.nanmax(v.label_sigma_mm[10:18]), v.label_sigma_mm[0]
+    assert end > mid
+    strict = _judge(tips, QualitySettings(max_label_sigma_mm=(mid + end) / 2), fitted=fitted)
+    assert not strict.accepted[0] and "label uncertain" in strict.reasons[0][0]
+    assert strict.accepted[10:18].all()
+
+
+def test_each_fit_check_names_its_reason():
+    q = QualitySettings()
+    assert quality_reasons("", (0.9, 0.9), (1.0, 1.0), 0.5, q) == []
+    (r,) = quality_reasons("", (0.9, q.min_iou / 2), (1.0, 1.0), 0.5, q)
+    assert r.startswith("IoU top")
+    (r,) = quality_reasons("", (0.9, 0.9), (q.max_tip_error_px + 1, 1.0), 0.5, q)
+    assert r.startswith("tip error rear")
+    (r,) = quality_reasons("", (0.9, 0.9), (1.0, 1.0), q.max_jump_mm + 1, q)
+    assert r.startswith("jump")
+    # The jump limit is per frame at 30 fps: at 60 fps half the distance is already a jump.
+    assert quality_reasons("", (0.9, 0.9), (1.0, 1.0), 0.6 * q.max_jump_mm, q, fps=60.0)
+    assert quality_reasons("nonlinear_divergence", (0.9, 0.9), (1.0, 1.0), 0.5, q) == ["solver: nonlinear_divergence"]
+
+
+def test_a_solver_failure_is_rejected_and_relabelled():
+    t = np.arange(30, dtype=np.float64)
+    truth = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    failures = [""] * 30
+    failures[12] = "nonlinear_divergence"
+    v = judge_track(truth, np.ones(30, bool), failures, np.full((30, 2), 0.9), np.full((30, 2), 1.0))
+    assert not v.accepted[12] and v.reasons[12] == ["solver: nonlinear_divergence"] and not v.smoothed[12]
+    assert v.accepted[np.arange(30) != 12].all()
