@@ -43,7 +43,11 @@ _EXPORTS = {
     "open_session": "session",
 }
 
-__all__ = ["__version__", *sorted(_EXPORTS)]
+__all__ = [
+    "AutolabelError", "Camera", "FitSettings", "LabelSettings", "Mesh", "PhoneGeometry", "Pose", "QualitySettings",
+    "Rig", "RunSettings", "Session", "TipSettings", "__version__", "builtin", "iter_batches", "label_sessions", "load",
+    "load_mesh", "load_rig", "make_session", "open_session",
+]
 
 if TYPE_CHECKING:
     from .datasets import iter_batches, load

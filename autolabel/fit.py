@@ -293,11 +293,12 @@ def solve_frame(
             return r if least_squares else jnp.sum(r * r)
 
         y0 = jnp.zeros(6, jnp.float32)
-        kwargs = dict(args=(pose, offset), max_steps=settings.solver.max_steps, throw=False)
+        args, max_steps = (pose, offset), settings.solver.max_steps
         if least_squares:
-            sol = optx.least_squares(_dense_jacobian(fn), solver, y0, options={"jac": "fwd"}, **kwargs)
+            sol = optx.least_squares(_dense_jacobian(fn), solver, y0, args, options={"jac": "fwd"},  # pyright: ignore[reportArgumentType]
+                                     max_steps=max_steps, throw=False)
         else:
-            sol = optx.minimise(fn, solver, y0, **kwargs)
+            sol = optx.minimise(fn, solver, y0, args, max_steps=max_steps, throw=False)  # pyright: ignore[reportArgumentType]
         # A stage that ran out of steps still improved the pose: keep its last iterate.
         pose = pose.retract(sol.value, tip)
         if least_squares:  # residuals at the last accepted iterate, prior last

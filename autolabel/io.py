@@ -17,6 +17,9 @@ Sizes are ``(width, height)`` in pixels, as in ``rig.json``; array shapes are ``
 from __future__ import annotations
 
 import os
+import re
+import socket
+import uuid
 from pathlib import Path
 from typing import Iterable
 
@@ -123,6 +126,57 @@ def image_size(image: np.ndarray) -> tuple[int, int]:
     return int(image.shape[1]), int(image.shape[0])
 
 
+def temporary_path(final: str | os.PathLike) -> Path:
+    """A hidden name beside ``final`` for writing it atomically: ``.<name>.tmp-<host>-<pid>-<random>``.
+
+    Unique across processes and hosts sharing a file system, so concurrent writers never
+    collide; the dot keeps it out of :func:`list_images` and of pyarrow's dataset discovery.
+    """
+    final = Path(final)
+    host = re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname())[:32] or "host"
+    return final.with_name(f".{final.name}.tmp-{host}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Flush a directory's entries to disk (a rename survives a power cut); a no-op where unsupported."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = False) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one.
+
+    Parameters
+    ----------
+    path : destination; its folder is created if missing.
+    data : the bytes.
+    durable : also flush the file and the rename to disk, so that it survives a power cut
+        (a killed process needs only the rename).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if durable:
+        fsync_dir(path.parent)
+
+
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write an RGB ``(H, W, 3)`` ``uint8`` image or an ``(H, W)`` mask as PNG, atomically.
 
@@ -132,10 +186,9 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     image : RGB ``uint8`` (written as colour), or a 2-D array (``bool`` masks are written
         as 0/255 so that they are visible in any viewer).
 
-    The bytes go to a hidden temporary file in the same folder which then replaces ``path``,
-    so a reader (or a resumed run) sees either the old file or the complete new one.
+    A reader (or a resumed run) sees either the old file or the complete new one
+    (:func:`atomic_write_bytes`).
     """
-    path = Path(path)
     image = np.asarray(image)
     if image.dtype == bool:
         image = image.astype(np.uint8) * 255
@@ -144,14 +197,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
     if not ok:
         raise ValueError(f"{path}: OpenCV could not encode an array of shape {image.shape}, {image.dtype}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        data.tofile(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_bytes(path, data.tobytes())
 
 
 def read_rgb_stack(paths: Iterable[str | os.PathLike]) -> np.ndarray:

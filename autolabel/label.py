@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -144,7 +145,7 @@ def label_chunk(
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
-        base = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
+        base: dict[str, Any] = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
                     digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),

@@ -192,8 +192,8 @@ def prepare_view(
     H, W = m.shape
     yy, xx = np.mgrid[0:H, 0:W]
     care_full = np.ones((H, W), np.float32)
-    tip_ok = tip_uv is not None and np.all(np.isfinite(tip_uv))
-    if full_mask is not None and settings.uncertain_beyond is not None and tip_ok:
+    tip_ok = tip_uv is not None and bool(np.all(np.isfinite(tip_uv)))
+    if full_mask is not None and settings.uncertain_beyond is not None and tip_uv is not None and tip_ok:
         far = np.hypot(xx - tip_uv[0], yy - tip_uv[1]) > settings.uncertain_beyond * theta_px
         care_full[(np.asarray(full_mask) > 0) & far] = 0.0
     if origin is None or scale is None:

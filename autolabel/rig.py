@@ -30,6 +30,7 @@ import numpy as np
 
 from .conventions import VIEWS
 from .errors import RigError
+from .io import atomic_write_bytes
 from .rasterizer import Camera
 
 __all__ = ["SCHEMA", "PhoneGeometry", "Rig", "RigError", "load_rig", "rig_from_json", "save_rig"]
@@ -259,7 +260,4 @@ def load_rig(path: str | os.PathLike, required: tuple[str, ...] = VIEWS) -> Rig:
 
 def save_rig(rig: Rig, path: str | os.PathLike) -> None:
     """Write ``rig.json`` atomically (a reader never sees a half-written file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(rig.to_json(), indent=1))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, json.dumps(rig.to_json(), indent=1).encode())

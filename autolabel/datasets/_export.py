@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..io import temporary_path
 from ._reader import (
     ImageSizes,
     dataset_root,
@@ -30,7 +31,6 @@ from ._reader import (
     view_image_path,
 )
 from ._schema import CLASS_NAMES, IMAGE_STRUCT, VIEWS, DatasetError, decode_metadata
-from ._writer import _tmp_path
 
 # Columns whose npz array is reshaped or derived; the rest keep their names and layouts.
 _NPZ_SKIP = ("tip_2d_rear", "tip_2d_top")
@@ -128,7 +128,7 @@ def export_npz(
         w, h = png_size(view_image_path(str(arrays["session_path"][0]), VIEWS[0], str(arrays["frame"][0])))
     else:
         h = w = 0  # no rows, or load_views is about to report the empty session_path
-    tmp = _tmp_path(out_path)
+    tmp = temporary_path(out_path)
     # A zip takes one open member at a time: images stream straight in, masks go through a
     # memory-mapped .npy beside it and are copied in afterwards.
     spool = tmp.with_name(tmp.name + "-masks.npy")
@@ -235,7 +235,7 @@ def export_parquet(
         meta["huggingface"] = _hf_metadata(list(IMAGE_COLUMNS))
     schema = schema.with_metadata(meta)
     root, sizes = dataset_root(dataset), ImageSizes()
-    tmp = _tmp_path(out_path)
+    tmp = temporary_path(out_path)
     try:
         with pq.ParquetWriter(tmp, schema) as writer:
             for start in range(0, max(table.num_rows, 1), rows_per_group):

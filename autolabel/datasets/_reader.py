@@ -33,6 +33,8 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from ..io import read_mask as read_bool_mask
+from ..io import read_rgb
 from ._schema import CLASS_NAMES, SCHEMA, VIEWS, DatasetError, decode_metadata
 from ._writer import MANIFEST, PART_GLOB
 
@@ -263,23 +265,17 @@ class ImageSizes:
 
 
 def read_view_image(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB; :class:`DatasetError` names a missing or unreadable file."""
+    """``(H, W, 3)`` uint8 RGB; the error names a missing or unreadable file."""
     if not path.is_file():
         raise DatasetError(f"{path}: view image missing")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DatasetError(f"{path}: cannot be decoded as an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return read_rgb(path)
 
 
 def read_mask(path: Path) -> np.ndarray:
-    """``(H, W)`` uint8, 1 where the mask PNG is nonzero."""
-    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if mask is None:
-        raise DatasetError(f"{path}: mask missing or cannot be decoded")
-    if mask.ndim == 3:
-        mask = mask.max(axis=2)
-    return (mask != 0).astype(np.uint8)
+    """``(H, W)`` uint8, 1 where the mask PNG is nonzero; the error names a missing or unreadable file."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: mask missing")
+    return read_bool_mask(path).astype(np.uint8)
 
 
 def mask_file(root: Path, rel: str) -> Path | None:

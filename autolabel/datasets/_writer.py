@@ -6,7 +6,7 @@ On-disk layout of a dataset ``DATASET.parquet/`` (a directory)::
       part-<session>-<chunk:06d>.parquet   one file per finished chunk, all columns incl. session
       _manifest.json                       finished (session, chunk) pairs, settings, metadata
       _masks/<session>/<view>/<frame>.png  refined masks (uint8 0/255), paths in mask_rear/top
-      .<name>.tmp-<pid>                    only while a file is being written
+      .<name>.tmp-<host>-<pid>-<random>    only while a file is being written
 
 The layout is flat and un-partitioned on purpose: hive directories plus the same column in
 the files break a plain ``pyarrow.parquet.read_table(root)``. Names starting with ``_`` or
@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
+from ..io import atomic_write_bytes, fsync_dir, temporary_path
 from ._schema import (
     FORMAT,
     VIEWS,
@@ -77,54 +78,22 @@ def part_name(session: str, chunk: int) -> str:
     return f"part-{safe_name(session)}-{int(chunk):06d}.parquet"
 
 
-def _fsync_dir(path: Path) -> None:
-    # The rename itself must reach the disk for the file to survive a power cut; a killed
-    # process needs only the rename. Not every platform can open a directory.
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _tmp_path(final: Path) -> Path:
-    return final.with_name(f".{final.name}.tmp-{os.getpid()}")
-
-
 def _fsync_file(path: Path) -> None:
     with open(path, "rb") as f:
         os.fsync(f.fileno())
 
 
-def atomic_write_bytes(path: Path, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
-
-    ``durable`` also flushes it to the disk (survives a power cut, not only a kill).
-    """
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        if durable:
-            f.flush()
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
-    if durable:
-        _fsync_dir(path.parent)
-
-
 def _atomic_write_table(table, path: Path, durable: bool = True) -> None:
-    tmp = _tmp_path(path)
-    pq.write_table(table, tmp)
+    tmp = temporary_path(path)
+    try:
+        pq.write_table(table, tmp)
+        if durable:
+            _fsync_file(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     if durable:
-        _fsync_file(tmp)
-    os.replace(tmp, path)
-    if durable:
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
 
 
 def read_manifest(root: Path) -> dict[str, Any]:
@@ -280,7 +249,7 @@ class DatasetWriter:
             for path in self._unsynced_masks:
                 _fsync_file(path)
             for folder in {p.parent for p in self._unsynced_masks}:
-                _fsync_dir(folder)
+                fsync_dir(folder)
         self._unsynced_masks.clear()
 
     # -- writing --------------------------------------------------------------------------

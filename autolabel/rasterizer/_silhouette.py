@@ -93,8 +93,7 @@ def _closest_edge(px, py, tri):
     caller that uses only the distance pays nothing for the derivatives (XLA drops them).
     """
     corners = [(tri[..., k, 0], tri[..., k, 1]) for k in range(3)]
-    best = None
-    cross = []
+    edges, cross = [], []
     for k in range(3):
         (ox, oy), (nx, ny) = corners[k], corners[(k + 1) % 3]
         ex, ey = nx - ox, ny - oy
@@ -102,14 +101,13 @@ def _closest_edge(px, py, tri):
         inv = 1.0 / jnp.maximum(ex * ex + ey * ey, _EPS)
         t = jnp.clip((qx * ex + qy * ey) * inv, 0.0, 1.0)
         rx, ry = qx - t * ex, qy - t * ey
-        d2 = rx * rx + ry * ry
+        edges.append((rx * rx + ry * ry, k, t, rx, ry))
         cross.append(ex * qy - ey * qx)
-        if best is None:
-            best = (d2, jnp.zeros(d2.shape, jnp.int32), t, rx, ry)
-        else:
-            closer = d2 < best[0]
-            best = tuple(jnp.where(closer, new, old) for new, old in zip((d2, k, t, rx, ry), best, strict=True))
-    d2, k, t, rx, ry = best
+    d2, k, t, rx, ry = edges[0]
+    k = jnp.zeros(d2.shape, jnp.int32)
+    for edge in edges[1:]:
+        closer = edge[0] < d2
+        d2, k, t, rx, ry = (jnp.where(closer, new, old) for new, old in zip(edge, (d2, k, t, rx, ry), strict=True))
     c0, c1, c2 = cross
     inside = ((c0 > 0) & (c1 > 0) & (c2 > 0)) | ((c0 < 0) & (c1 < 0) & (c2 < 0))
     sign = jnp.where(inside, 1.0, -1.0)
@@ -129,7 +127,8 @@ def _signed_d2(px, py, tri):
 def _window_pixels(size: int, dtype) -> tuple[Float[Array, "S S"], Float[Array, "S S"]]:
     """Window pixel centres as ``(u, v)`` grids; ``[i, j]`` is column ``j``, row ``i``."""
     r = jnp.arange(size, dtype=dtype)
-    return jnp.meshgrid(r, r, indexing="xy")
+    u, v = jnp.meshgrid(r, r, indexing="xy")
+    return u, v
 
 
 def _face_vertices(verts_uv, faces, depth, origin, z_near):
