@@ -14,14 +14,22 @@ for the thumb, proximal) phalanx and the next segment, as a segmenter would see 
 are drawn by OpenCV polygon fill of the projected triangles (``cv2.projectPoints``), so
 nothing here shares code with :mod:`autolabel.rasterizer` beyond the camera parameters.
 RGB views are painted back to front with Lambertian shading over a fixed background.
+
+The last section renders what a user captures to calibrate the rig: a ChArUco board in
+several poses and the screen's ArUco markers, seen through a view's camera
+(:func:`synthetic_calibration_views`). Its planar-texture renderer (:func:`render_plane`)
+maps every sub-pixel exactly through the lens and the plane's homography, so it shares
+nothing with :mod:`autolabel.calibrate` beyond the pattern images.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -33,6 +41,16 @@ from .io import write_png
 from .meshes import Mesh, builtin
 from .rasterizer import Camera
 from .rig import PhoneGeometry, Rig, save_rig
+
+if TYPE_CHECKING:
+    from .calibrate import BoardSpec, ScreenMarkers
+
+__all__ = [
+    "BOARD_POSES", "FINGERS", "FPS", "PHONE", "SKIN_RGB", "FingerShape", "FingerState", "MaskNoise", "SessionTruth",
+    "background", "corrupt_mask", "draw_mask", "draw_rgb", "fill_triangles", "finger_parts", "gross_failure",
+    "load_truth", "look_at", "make_session", "paper_rig", "pose_from_state", "project_cv", "render_plane",
+    "synthetic_calibration_views", "trajectory", "undistort_normalized",
+]
 
 FPS = 30
 #: The paper's phone (a Pixel 3), whose screen and front camera the synthetic rig is built around.
@@ -58,7 +76,7 @@ def look_at(center, target, down_hint) -> tuple[np.ndarray, np.ndarray]:
 
 
 def paper_rig(view_size: int = 256) -> Rig:
-    """The virtual cameras of the paper's two-mirror mount, for ``view_size``² views."""
+    """Build the virtual cameras of the paper's two-mirror mount, for ``view_size``² views."""
     s = view_size / 256.0
     c = (view_size - 1) / 2.0
     cam_top = np.array(PHONE.front_camera_mm) * [1, 1, -1] + [0, 0, 2 * PHONE.top_mirror_z_mm]
@@ -92,7 +110,7 @@ FINGERS = {
 
 
 def _segment_mesh(length: float, radius: float) -> trimesh.Trimesh:
-    """A capsule from the origin along −x, in the segment's own frame."""
+    """Build a capsule from the origin along −x, in the segment's own frame."""
     cap = trimesh.creation.capsule(height=length, radius=radius, count=[12, 12])
     cap.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
     cap.apply_translation([-length / 2.0, 0.0, 0.0])
@@ -106,7 +124,7 @@ def _bend(angle: float) -> np.ndarray:
 
 
 def finger_parts(mesh: Mesh, digit: str, flexion: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The distal mesh and the two proximal segments, all in the distal mesh frame.
+    """Pose the distal mesh and the two proximal segments, all in the distal mesh frame.
 
     ``flexion`` (rad) bends each joint toward the pad. Returns ``[(vertices, faces), ...]``
     with the distal phalanx first.
@@ -114,7 +132,7 @@ def finger_parts(mesh: Mesh, digit: str, flexion: float) -> list[tuple[np.ndarra
     shape = FINGERS[digit]
     parts = [(np.asarray(mesh.vertices, float), np.asarray(mesh.faces))]
     origin, R = np.zeros(3), np.eye(3)
-    for length, radius in zip(shape.lengths_mm, shape.radii_mm):
+    for length, radius in zip(shape.lengths_mm, shape.radii_mm, strict=True):
         R = R @ _bend(flexion)
         seg = _segment_mesh(length, radius)
         parts.append((seg.vertices @ R.T + origin, np.asarray(seg.faces)))
@@ -154,7 +172,7 @@ def pose_from_state(mesh: Mesh, state: FingerState) -> tuple[np.ndarray, np.ndar
 
 
 def _smooth(rng, n: int, scale: float, period_frames: float) -> np.ndarray:
-    """A smooth random signal: a few sinusoids, amplitude ~``scale``."""
+    """Draw a smooth random signal: a few sinusoids, amplitude ~``scale``."""
     k = np.arange(n)
     out = np.zeros(n)
     for _ in range(3):
@@ -240,7 +258,7 @@ def draw_mask(camera: Camera, parts, R, t) -> np.ndarray:
 
 
 def background(camera: Camera, seed: int) -> np.ndarray:
-    """A fixed RGB background for a view: the phone's screen and body over a textured desk."""
+    """Paint a fixed RGB background for a view: the phone's screen and body over a textured desk."""
     w, h = camera.image_size
     rng = np.random.default_rng(seed)
     noise = cv2.resize(rng.uniform(0, 1, (h // 8, w // 8, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
@@ -258,7 +276,8 @@ def background(camera: Camera, seed: int) -> np.ndarray:
         sq = np.array([[x, y, 0], [x + 6, y, 0], [x + 6, y - 6, 0], [x, y - 6, 0]], float)
         uv, depth = project_cv(camera, sq)
         if np.all(depth > 1):
-            cv2.fillConvexPoly(img, np.round(uv * 16).astype(np.int32), (200, 160 - 20 * i, 60 + 25 * i), cv2.LINE_AA, 4)
+            colour = (200, 160 - 20 * i, 60 + 25 * i)
+            cv2.fillConvexPoly(img, np.round(uv * 16).astype(np.int32), colour, cv2.LINE_AA, 4)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -302,13 +321,14 @@ def draw_rgb(camera: Camera, parts, R, t, bg: np.ndarray, rng, supersample: int 
 class MaskNoise:
     """Corruptions that make a drawn mask look like a segmenter's output.
 
-    Attributes:
-        boundary_px: amplitude of a smooth random displacement of the boundary.
-        grow_px: the mask is dilated (or eroded, if negative) by up to this many px.
-        blobs: spurious blobs added away from the finger, per view.
-        holes: small holes punched inside the finger, per view.
-        failures: probability, per frame and view, of a gross segmentation failure at the
-            distal phalanx (:func:`gross_failure`): the outliers that quality flags are for.
+    Attributes
+    ----------
+    boundary_px : amplitude of a smooth random displacement of the boundary.
+    grow_px : the mask is dilated (or eroded, if negative) by up to this many px.
+    blobs : spurious blobs added away from the finger, per view.
+    holes : small holes punched inside the finger, per view.
+    failures : probability, per frame and view, of a gross segmentation failure at the
+        distal phalanx (:func:`gross_failure`): the outliers that quality flags are for.
     """
 
     boundary_px: float = 1.5
@@ -341,13 +361,17 @@ def corrupt_mask(mask: np.ndarray, noise: MaskNoise, rng) -> np.ndarray:
         c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         if len(xs) and np.hypot(xs.mean() - c[0], ys.mean() - c[1]) < 40:
             continue  # keep blobs apart from the finger, as a segmenter's false positives are
-        cv2.ellipse(m.view(np.uint8), c, (int(rng.integers(2, 6)), int(rng.integers(2, 5))), float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        axes = (int(rng.integers(2, 6)), int(rng.integers(2, 5)))
+        cv2.ellipse(m.view(np.uint8), c, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
     return m
 
 
 def gross_failure(mask: np.ndarray, distal: np.ndarray, rng) -> np.ndarray:
-    """``mask`` with a bite taken out of the distal phalanx ``distal`` (glare, a shadow) or a
-    disc of false skin merged onto it (a neighbouring finger), each of about its size."""
+    """Spoil the distal phalanx of ``mask``, as a segmenter's gross failure does.
+
+    Either a bite is taken out of the distal phalanx ``distal`` (glare, a shadow) or a disc
+    of false skin is merged onto it (a neighbouring finger), each of about its size.
+    """
     ys, xs = np.nonzero(distal)
     if not len(xs):
         return mask
@@ -450,7 +474,8 @@ def make_session(
                 shown = gross_failure(shown, distal[i, j], rng)
             write_png(out / "masks" / v / f"{stem}.png", shown.astype(np.uint8) * 255)
             if rgb:
-                write_png(out / "views" / v / f"{stem}.png", draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v])
+                view = draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v]
+                write_png(out / "views" / v / f"{stem}.png", view)
     np.savez_compressed(
         out / "truth.npz", stems=np.array(stems), rotation=rot, translation=trans, tip=tip,
         tip_2d=tip_2d, present=present, distal_mask=distal, hand=hand, digit=digit,
@@ -466,3 +491,185 @@ def load_truth(session_dir: str | os.PathLike) -> SessionTruth:
         p, tuple(str(s) for s in z["stems"]), str(z["hand"]), str(z["digit"]), z["rotation"],
         z["translation"], z["tip"], z["tip_2d"], z["present"], z["distal_mask"],
     )
+
+
+# ----------------------------------------------------------------------------- calibration views
+
+
+def undistort_normalized(xy_d: np.ndarray, dist, iters: int = 30) -> np.ndarray:
+    """Invert OpenCV's lens distortion by fixed-point iteration.
+
+    Parameters
+    ----------
+    xy_d : ``(..., 2)`` array
+        Distorted normalised image coordinates.
+    dist : ``(4,)`` or ``(5,)`` array
+        OpenCV's ``(k1, k2, p1, p2[, k3])``.
+    iters : int
+        Fixed-point iterations; 30 reach ~1e-12 for the mild lenses of mirror views.
+
+    Returns
+    -------
+    ``(..., 2)`` array
+        The undistorted normalised coordinates.
+    """
+    k1, k2, p1, p2, k3 = (list(np.asarray(dist, float).ravel()) + [0.0] * 5)[:5]
+    xy = xy_d.copy()
+    for _ in range(iters):
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        xy = np.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], -1)
+    return xy
+
+
+@functools.lru_cache(maxsize=8)
+def _view_rays(K_bytes: bytes, dist_bytes: bytes, size: tuple[int, int], ss: int) -> np.ndarray:
+    """Undistorted normalised coordinates ``(h·ss, w·ss, 2)`` of every sub-pixel centre of a view.
+
+    Keyed by bytes so that the cache sees equal cameras as equal: every board pose of a view
+    reuses the same rays.
+    """
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
+    dist = np.frombuffer(dist_bytes, np.float64)
+    w, h = size
+    us = (np.arange(w * ss) + 0.5) / ss - 0.5
+    vs = (np.arange(h * ss) + 0.5) / ss - 0.5
+    u, v = np.meshgrid(us, vs)
+    yd = (v - K[1, 2]) / K[1, 1]
+    xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    xy = np.stack([xd, yd], -1)
+    return undistort_normalized(xy, dist) if np.any(dist != 0) else xy
+
+
+def render_plane(
+    texture: np.ndarray, A: np.ndarray, R, t, K, dist, size: tuple[int, int] = (256, 256), ss: int = 4,
+    blur_px: float = 0.5,
+) -> np.ndarray:
+    """Render a planar texture through a camera, independently of :mod:`autolabel.calibrate`.
+
+    Each of the ``ss``² sub-pixels of a view pixel is undistorted exactly
+    (:func:`undistort_normalized`) and sent through the inverse of the plane's homography
+    ``H = [r1 r2 t] A`` into the texture (``cv2.remap``); a Gaussian blur of ``blur_px`` view
+    px (a lens's point spread, which moves no straight edge) and area averaging make an
+    antialiased camera. What lies off the texture or behind the camera is white.
+
+    Parameters
+    ----------
+    texture : ``(th, tw)`` uint8 array
+        The plane's image (a board or the screen).
+    A : ``(3, 3)`` array
+        Texture pixel ``(u, v, 1)`` → plane mm ``(x, y, 1)``.
+    R, t : ``(3, 3)`` and ``(3,)`` arrays
+        The plane's pose: a point ``(x, y, 0)`` of the plane is ``R (x, y, 0) + t`` in the camera.
+    K, dist : ``(3, 3)`` and ``(4,)`` or ``(5,)`` arrays
+        The camera's intrinsics and OpenCV distortion.
+    size : (int, int)
+        The view's ``(w, h)`` in px.
+    ss : int
+        Supersampling factor per axis.
+    blur_px : float
+        σ of the lens blur in view px; 0 for none.
+
+    Returns
+    -------
+    ``(h, w)`` uint8 array
+        The view.
+    """
+    rays = _view_rays(np.asarray(K, float).tobytes(), np.asarray(dist, float).ravel().tobytes(), tuple(size), ss)
+    R, t = np.asarray(R, float), np.asarray(t, float)
+    H = np.column_stack([R[:, 0], R[:, 1], t]) @ A
+    q = np.concatenate([rays, np.ones(rays.shape[:2] + (1,))], -1) @ np.linalg.inv(H).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = (q[..., :2] / q[..., 2:]).astype(np.float32)
+    # Rays parallel to the plane or meeting it behind the camera see no texture.
+    m[~np.isfinite(m)] = -1e6
+    m[q[..., 2] <= 0] = -1e6
+    big = cv2.remap(texture, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+    big = big.astype(np.float32)
+    if blur_px > 0:
+        big = cv2.GaussianBlur(big, (0, 0), blur_px * ss)
+    small = cv2.resize(big, tuple(size), interpolation=cv2.INTER_AREA)
+    return np.clip(np.round(small), 0, 255).astype(np.uint8)
+
+
+def _rot_xyz(rx_deg: float, ry_deg: float, rz_deg: float) -> np.ndarray:
+    """Build the ``(3, 3)`` rotation about x, then y, then z (fixed axes), by angles in degrees."""
+    R = np.eye(3)
+    for axis, ang in zip(np.eye(3), np.radians([rx_deg, ry_deg, rz_deg]), strict=True):
+        R = cv2.Rodrigues(axis * ang)[0] @ R
+    return R
+
+
+#: Board poses in camera coordinates: (tilt x°, tilt y°, roll°, offset x mm, offset y mm,
+#: distance mm at f = 300 px; scaled by f / 300 so the board fills the same share of a view).
+#: Varied tilts and placements, as OpenCV's calibration needs to separate focal length from distance.
+BOARD_POSES = (
+    (0, 0, 0, 0, 0, 110), (30, 0, 5, -18, -12, 100), (-30, 0, -5, 18, 12, 100), (0, 35, 10, 15, -15, 105),
+    (0, -35, -10, -15, 15, 105), (25, 25, 20, 21, 18, 115), (-25, 25, -15, -21, 18, 115),
+    (25, -25, 0, 21, -18, 115), (-20, -30, 30, -21, -21, 120), (15, 10, 90, 0, 0, 95),
+)
+
+
+def synthetic_calibration_views(
+    camera: Camera, board_spec: BoardSpec | None = None, markers_spec: ScreenMarkers | None = None,
+    poses=BOARD_POSES, ss: int = 3,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Render what a user captures to calibrate a view: board images and the screen markers.
+
+    The board's texture is :func:`autolabel.calibrate.board_image` at 10 px/mm, centred in
+    front of the camera in each of ``poses``; the screen's is
+    :func:`autolabel.calibrate.screen_marker_image`, placed on the phone's screen by
+    ``markers_spec.top_left_mm`` and ``markers_spec.screen_mm`` (rows toward −y) and seen from
+    the camera's own pose. Both go through :func:`render_plane`.
+
+    Parameters
+    ----------
+    camera : Camera
+        The view's camera (intrinsics, distortion, pose in the phone frame, image size).
+    board_spec : BoardSpec, optional
+        The ChArUco board; default :class:`autolabel.calibrate.BoardSpec`.
+    markers_spec : ScreenMarkers, optional
+        The markers shown on the screen; default :class:`autolabel.calibrate.ScreenMarkers`.
+    poses : sequence of 6-tuples
+        Board poses in the layout of :data:`BOARD_POSES`.
+    ss : int
+        Supersampling factor of :func:`render_plane`.
+
+    Returns
+    -------
+    board_images : list of ``(h, w)`` uint8 arrays
+        One per pose.
+    screen_image : ``(h, w)`` uint8 array
+        The screen markers; input for :func:`autolabel.calibrate.calibrate_view`.
+    """
+    # Imported here, not at the top: only these views need calibrate's pattern images.
+    from .calibrate import BoardSpec, ScreenMarkers, board_image, screen_marker_image
+
+    board_spec = board_spec or BoardSpec()
+    markers_spec = markers_spec or ScreenMarkers()
+    K = np.asarray(camera.K, float)
+    dist = np.asarray(camera.dist, float)
+    size = camera.image_size
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    px_per_mm = 10.0
+    tex = board_image(board_spec, px_per_mm)
+    s = 1.0 / px_per_mm
+    # Texture pixel (u, v) has its centre at ((u + .5) s, (v + .5) s) mm of the board.
+    A_board = np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1.0]])
+    centre = np.array([tex.shape[1] * s / 2, tex.shape[0] * s / 2, 0.0])
+    boards = []
+    for tx, ty, rz, ox, oy, d in poses:
+        R = _rot_xyz(tx, ty, rz)
+        k = f / 300.0
+        t = np.array([ox * k, oy * k, d * k]) - R @ centre
+        boards.append(render_plane(tex, A_board, R, t, K, dist, size, ss))
+    sx = markers_spec.screen_mm[0] / markers_spec.screen_px[0]
+    sy = markers_spec.screen_mm[1] / markers_spec.screen_px[1]
+    x0, y0 = markers_spec.top_left_mm
+    A_screen = np.array([[sx, 0, x0 + 0.5 * sx], [0, -sy, y0 - 0.5 * sy], [0, 0, 1.0]])
+    screen = render_plane(screen_marker_image(markers_spec), A_screen, np.asarray(camera.R, float),
+                          np.asarray(camera.t, float), K, dist, size, ss)
+    return boards, screen

@@ -1,12 +1,13 @@
 """Calibration on synthetic renders through known virtual cameras.
 
-The renderer here is independent of ``autolabel.calibrate``: a planar texture (the board,
-or the screen image) is mapped into the view by the exact homography of its known pose,
-``H = K [r1 r2 t] A`` with ``A`` texture px → plane mm, and lens distortion is applied
-exactly by ``cv2.remap`` with the inverse map (each distorted view pixel is undistorted by
-fixed-point iteration, then sent through ``H⁻¹`` into the texture). Rendering happens at
-``SS``× the view size, blurred by a Gaussian lens PSF (σ = ``BLUR_PX``; a symmetric blur
-moves no straight edge) and averaged down with ``INTER_AREA``, an antialiased camera.
+The renderer (:func:`autolabel.synth.render_plane`) is independent of ``autolabel.calibrate``:
+a planar texture (the board, or the screen image) is mapped into the view by the exact
+homography of its known pose, ``H = K [r1 r2 t] A`` with ``A`` texture px → plane mm, and lens
+distortion is applied exactly by ``cv2.remap`` with the inverse map (each distorted view pixel
+is undistorted by fixed-point iteration, then sent through ``H⁻¹`` into the texture).
+Rendering happens at ``SS``× the view size, blurred by a Gaussian lens PSF (σ = ``BLUR_PX``; a
+symmetric blur moves no straight edge) and averaged down with ``INTER_AREA``, an antialiased
+camera. The board poses and cameras are this file's own.
 The screen's phone-frame placement is derived here from the documented convention, not
 taken from ``marker_corners_phone``, so that test checks it.
 """
@@ -37,6 +38,7 @@ from autolabel.calibrate import (
     screen_marker_image,
 )
 from autolabel.rig import load_rig
+from autolabel.synth import render_plane
 
 SIZE = (256, 256)  # view (w, h) px
 SS = 4  # supersampling factor of the renderer
@@ -78,53 +80,9 @@ def rot(rx=0.0, ry=0.0, rz=0.0):
     return R
 
 
-def undistort_normalized(xy_d, dist, iters=30):
-    """Invert OpenCV's distortion by fixed-point iteration (exact to ~1e-12 for mild lenses)."""
-    k1, k2, p1, p2, k3 = dist
-    xy = xy_d.copy()
-    for _ in range(iters):
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        xy = np.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], -1)
-    return xy
-
-
-_RAY_CACHE = {}
-
-
-def view_rays(K, dist):
-    """Undistorted normalised coordinates (h·SS, w·SS, 2) of every supersampled view pixel."""
-    key = (K.tobytes(), np.asarray(dist).tobytes())
-    if key not in _RAY_CACHE:
-        w, h = SIZE
-        us = (np.arange(w * SS) + 0.5) / SS - 0.5  # supersampled pixel centres in view px
-        vs = (np.arange(h * SS) + 0.5) / SS - 0.5
-        u, v = np.meshgrid(us, vs)
-        yd = (v - K[1, 2]) / K[1, 1]
-        xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
-        _RAY_CACHE[key] = undistort_normalized(np.stack([xd, yd], -1), np.asarray(dist, float))
-    return _RAY_CACHE[key]
-
-
-def render_plane(texture, A, R, t, K, dist, blur_px=BLUR_PX):
-    """View (h, w) uint8 of a planar texture; ``A`` maps texture px (homogeneous) to plane
-    mm ``(x, y, 1)``, and the plane z = 0 is posed by ``X_cam = R X + t``. ``blur_px`` is
-    the σ (view px) of a Gaussian lens blur, which moves no straight edge."""
-    H = np.column_stack([R[:, 0], R[:, 1], t]) @ A  # texture px -> normalised camera coords
-    rays = view_rays(K, dist)
-    q = np.concatenate([rays, np.ones(rays.shape[:2] + (1,))], -1) @ np.linalg.inv(H).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        m = (q[..., :2] / q[..., 2:]).astype(np.float32)
-    m[q[..., 2] <= 0] = -1e6  # behind the plane's horizon
-    big = cv2.remap(texture, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=255)
-    big = big.astype(np.float32)
-    if blur_px > 0:
-        big = cv2.GaussianBlur(big, (0, 0), blur_px * SS)
-    small = cv2.resize(big, SIZE, interpolation=cv2.INTER_AREA)
-    return np.clip(np.round(small), 0, 255).astype(np.uint8)
+def render_view(texture, A, R, t, K, dist):
+    """View (h, w) uint8 of a planar texture posed by ``X_cam = R X + t`` (``A``: texture px → plane mm)."""
+    return render_plane(texture, A, R, t, K, dist, SIZE, SS, BLUR_PX)
 
 
 def board_texture():
@@ -166,7 +124,7 @@ def render_board(pose, K, dist, texture):
     tx, ty, rz, ox, oy, d = pose
     R = rot(tx, ty, rz)
     t = np.array([ox, oy, d]) - R @ BOARD_CENTER_MM
-    return render_plane(texture, board_A(), R, t, K, dist)
+    return render_view(texture, board_A(), R, t, K, dist)
 
 
 def camera_top():
@@ -189,7 +147,7 @@ def top_views():
     tex = board_texture()
     boards = [render_board(p, K_TOP, DIST_TOP, tex) for p in BOARD_POSES]
     R, t = camera_top()
-    screen = render_plane(screen_marker_image(SCREEN), screen_A(), R, t, K_TOP, DIST_TOP)
+    screen = render_view(screen_marker_image(SCREEN), screen_A(), R, t, K_TOP, DIST_TOP)
     return boards, screen, R, t
 
 
@@ -198,7 +156,7 @@ def rear_views():
     tex = board_texture()
     boards = [render_board(p, K_REAR, DIST_REAR, tex) for p in BOARD_POSES]
     R, t = camera_rear()
-    screen = render_plane(screen_marker_image(SCREEN), screen_A(), R, t, K_REAR, DIST_REAR)
+    screen = render_view(screen_marker_image(SCREEN), screen_A(), R, t, K_REAR, DIST_REAR)
     return boards, screen, R, t
 
 
@@ -363,7 +321,7 @@ def test_refuses_poor_coverage():
     res = calibrate_intrinsics(boards, BOARD)
     assert res.n_images_used == len(poses) and res.rms_px < 0.3 and res.coverage < 0.2
     R, t = camera_top()
-    screen = render_plane(screen_marker_image(SCREEN), screen_A(), R, t, K_TOP, DIST_TOP)
+    screen = render_view(screen_marker_image(SCREEN), screen_A(), R, t, K_TOP, DIST_TOP)
     with pytest.raises(CalibrationError, match=r"top: board corners cover only \d+% of the image, need 30%"):
         calibrate_view(boards, screen, BOARD, SCREEN, view="top")
 

@@ -1,4 +1,4 @@
-"""Inspection: overlays, contact sheets, plots and the HTML page of a dataset.
+"""Reports: overlays, contact sheets, plots and the HTML page of a dataset; the rig's mirrors.
 
 The dataset here is written directly from a synthetic session's ground truth (no fitting),
 so every layer has a known right answer: the fitted silhouette is the true distal phalanx
@@ -8,21 +8,27 @@ the truth's ``tip_2d`` (``cv2.projectPoints``).
 
 from __future__ import annotations
 
+import functools
 import re
 
 import cv2
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 
 from autolabel import synth
+from autolabel.conventions import VIEWS
 from autolabel.datasets import DatasetError, DatasetWriter, make_row, mesh_metadata
-from autolabel.inspect import (
+from autolabel.label import LabelSettings
+from autolabel.meshes import builtin
+from autolabel.report import (
     MASK_RGB,
     SILHOUETTE_RGB,
     TIP_EST_RGB,
     TIP_PROJ_RGB,
     contact_sheet,
     draw_fit_overlay,
+    draw_phone,
     fit_figure,
     frame_layers,
     frustum_corners,
@@ -32,10 +38,8 @@ from autolabel.inspect import (
     select_frames,
     worst_frames,
 )
-from autolabel.label import LabelSettings
-from autolabel.meshes import builtin
+from autolabel.rig import PhoneGeometry
 
-VIEWS = ("rear", "top")
 N_FRAMES = 5  # after one frame without a finger
 
 
@@ -100,6 +104,11 @@ def test_layers_match_the_independent_truth(dataset):
     assert all(empty[v].silhouette is None and empty[v].tip_proj is None and empty[v].mask is None for v in VIEWS)
 
 
+def _pixel(image, scale, u, v):
+    """Read the colour of an upscaled drawing at view pixel ``(u, v)``."""
+    return tuple(image[int(round((v + 0.5) * scale - 0.5)), int(round((u + 0.5) * scale - 0.5))])
+
+
 def test_overlay_marks_the_tips_and_outlines():
     img = np.full((64, 64, 3), 90, np.uint8)
     mask = np.zeros((64, 64), bool)
@@ -109,7 +118,7 @@ def test_overlay_marks_the_tips_and_outlines():
     for scale in (1, 3):
         out = draw_fit_overlay(img, mask, sil, tip_est=(50.0, 10.0), tip_proj=(45.0, 52.0), scale=scale)
         assert out.shape == (64 * scale, 64 * scale, 3)
-        px = lambda u, v: tuple(out[int(round((v + 0.5) * scale - 0.5)), int(round((u + 0.5) * scale - 0.5))])  # noqa: E731
+        px = functools.partial(_pixel, out, scale)
         assert px(45.0, 52.0) == TIP_PROJ_RGB
         assert px(50.0, 10.0) == TIP_EST_RGB  # the cross's centre
         assert px(52.0, 10.0) == TIP_EST_RGB  # and its arm
@@ -209,5 +218,21 @@ def test_mirrors_and_frusta_of_the_paper_rig():
         corners = frustum_corners(rig[v], 100.0)
         R, t = np.asarray(rig[v].R, float), np.asarray(rig[v].t, float)
         uv, _ = cv2.projectPoints(corners, cv2.Rodrigues(R)[0], t, np.asarray(rig[v].K, float), None)
-        np.testing.assert_allclose(uv.reshape(4, 2), [[-0.5, -0.5], [255.5, -0.5], [255.5, 255.5], [-0.5, 255.5]], atol=1e-3)
+        outer = [[-0.5, -0.5], [255.5, -0.5], [255.5, 255.5], [-0.5, 255.5]]
+        np.testing.assert_allclose(uv.reshape(4, 2), outer, atol=1e-3)
         np.testing.assert_allclose((corners @ R.T + t)[:, 2], 100.0, atol=1e-3)
+
+
+def test_the_phone_drawn_is_the_one_given():
+    phone = PhoneGeometry(body_mm=(70.0, 150.0), thickness_mm=9.0, front_camera_mm=(12.0, -5.0, 0.0),
+                          top_mirror_z_mm=60.0)
+    ax_xy, ax_yz = Figure().subplots(1, 2)
+    draw_phone(ax_xy, "xy", phone)
+    draw_phone(ax_yz, "yz", phone)
+    body, screen = (patch.get_bbox().bounds for patch in ax_xy.patches)  # (x0, y0, width, height)
+    np.testing.assert_allclose(body, (-35.0, -150.0, 70.0, 150.0))
+    lo, hi = phone.screen_corners_mm.min(0), phone.screen_corners_mm.max(0)
+    np.testing.assert_allclose(screen, (lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]))
+    np.testing.assert_allclose(np.ravel(ax_xy.lines[0].get_xydata()), (12.0, -5.0))
+    np.testing.assert_allclose(ax_yz.patches[0].get_bbox().bounds, (-150.0, -9.0, 150.0, 9.0))
+    assert any(np.allclose(line.get_ydata(), 60.0) for line in ax_yz.lines)  # the top mirror
