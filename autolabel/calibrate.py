@@ -457,7 +457,7 @@ def detect_board(image: np.ndarray, spec: BoardSpec, min_corners: int = 6) -> Bo
     empty = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, int)
     if ids is None or len(ids) == 0:
         return BoardDetection(*empty, n_markers, f"board not found ({n_markers} board markers decoded)")
-    obj, img = board.matchImagePoints(corners, ids)
+    obj, img = board.matchImagePoints(corners, ids)  # pyright: ignore[reportCallIssue, reportArgumentType]
     obj = np.asarray(obj, np.float64).reshape(-1, 3)
     ids = np.asarray(ids).ravel().astype(int)
     img = _polish_saddles(_gray(image), np.asarray(img, np.float64).reshape(-1, 2), spec)
@@ -643,11 +643,13 @@ def calibrate_intrinsics(
             f"only {len(detections)} usable board images, need at least {min_images} ({why})"
         )
 
+    assert image_size is not None  # set from the first readable image, and there is one
+    size = (int(image_size[0]), int(image_size[1]))
     obj = [d.object_mm.astype(np.float32) for d in detections.values()]
     img_pts = [d.image_px.astype(np.float32) for d in detections.values()]
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     _, K, dist, rvecs, tvecs = cv2.calibrateCamera(
-        obj, img_pts, tuple(image_size), None, None, flags=settings.flags, criteria=criteria
+        obj, img_pts, size, None, None, flags=settings.flags, criteria=criteria  # pyright: ignore[reportArgumentType, reportCallIssue]
     )
     dist = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
     dist = np.concatenate([dist, np.zeros(max(0, 5 - dist.size))])[:5]
@@ -663,10 +665,10 @@ def calibrate_intrinsics(
         dist=dist,
         rms_px=_rms(np.concatenate(all_res)),
         n_images_used=len(detections),
-        coverage=_coverage(img_pts, tuple(image_size)),
+        coverage=_coverage(img_pts, size),
         per_image_rms=per_image,
         skipped=skipped,
-        image_size=(int(image_size[0]), int(image_size[1])),
+        image_size=size,
     )
 
 

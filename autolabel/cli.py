@@ -118,7 +118,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from .inspect import inspect_dataset
+    from .report import inspect_dataset
 
     frames = args.frames.split(",") if args.frames else None
     index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst)

@@ -12,6 +12,7 @@ import numpy as np
 from . import synth
 from .datasets import load
 from .label import LabelSettings, label_sessions
+from .report import inspect_dataset
 
 
 @dataclass(frozen=True)
@@ -90,15 +91,10 @@ def run_demo(
     rot_err = rotation_error_deg(d["rotation"][acc].astype(np.float64), truth.rotation[idx[acc]])
     cos = np.sum(d["rotation"][acc][:, :, 0] * truth.rotation[idx[acc]][:, :, 0], axis=1)
     axis_err = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    overlay = report = None
-    try:
-        from .inspect import inspect_dataset
-
-        report = inspect_dataset(dataset, out / "inspect", worst=6)
-        sheets = sorted((out / "inspect").glob("*sheet*.png"))
-        if sheets:
-            overlay = out / "overlay.png"
-            shutil.copyfile(sheets[0], overlay)
-    except ImportError:
-        pass
+    overlay = None
+    report = inspect_dataset(dataset, out / "inspect", worst=6)
+    sheets = sorted((out / "inspect").glob("*sheet*.png"))
+    if sheets:
+        overlay = out / "overlay.png"
+        shutil.copyfile(sheets[0], overlay)
     return DemoReport(truth.path, dataset, overlay, report, rep.frames, rep.accepted, tip_err, rot_err, axis_err, time.perf_counter() - t0)

@@ -40,7 +40,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import cv2
 import numpy as np
@@ -91,7 +91,7 @@ class FrameError(UserWarning):
 # --------------------------------------------------------------------------- frames
 
 
-def _frame_files(source: Path) -> tuple[str, object]:
+def _frame_files(source: Path) -> tuple[str, Any]:
     """``("video", path)`` or ``("images", {stem: path})`` for a frames folder or file."""
     if source.is_file():
         if source.suffix.lower() in VIDEO_SUFFIXES:
@@ -209,7 +209,7 @@ def _iter_video(path: Path, report, skip) -> Iterator[tuple[str, np.ndarray]]:
                 rgb = np.repeat(rgb[..., None], 3, axis=-1)
             yield stem, np.ascontiguousarray(rgb[..., :3], dtype=np.uint8)
     finally:
-        frames.close()  # releases the ffmpeg subprocess even when the caller stops early
+        frames.close()  # pyright: ignore[reportAttributeAccessIssue]  # releases ffmpeg when the caller stops early
 
 
 # --------------------------------------------------------------------------- geometry
@@ -431,7 +431,7 @@ def preprocess_session(
     for view in views:
         if rig.rois.get(view) is None:
             raise PreprocessError(f"{rig_name}: views.{view} has no 'roi'; cannot cut it from the raw frames")
-    sizes = {view: tuple(rig[view].image_size) for view in views}
+    sizes = {view: rig[view].image_size for view in views}
     out = {view: session / VIEWS_DIR / view for view in views}
 
     def done(stem: str) -> bool:

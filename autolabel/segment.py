@@ -550,9 +550,8 @@ class BackgroundSkinSegmenter:
             (:func:`choose_background_frames`).
         """
         views = np.asarray(views)
-        if frames is None:
-            frames = choose_background_frames(views, self.max_background_frames)
-        model = fit_background(views[np.asarray(frames, dtype=int)])
+        chosen = choose_background_frames(views, self.max_background_frames) if frames is None else frames
+        model = fit_background(views[np.asarray(chosen, dtype=int)])
         return replace(self, backgrounds={**(self.backgrounds or {}), view: model})
 
     def score(self, frame: np.ndarray, model: BackgroundModel) -> np.ndarray:
@@ -570,7 +569,7 @@ class BackgroundSkinSegmenter:
         views = np.asarray(views)
         model = (self.backgrounds or {}).get(view)
         if model is None:
-            model = self.fit(views, view).backgrounds[view]
+            model = fit_background(views[choose_background_frames(views, self.max_background_frames)])
         if model.median_lab.shape != views.shape[1:]:
             raise MaskError(f"view {view!r}: background model is {model.size[0]}×{model.size[1]}, "
                              f"views are {views.shape[2]}×{views.shape[1]}")

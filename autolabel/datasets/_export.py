@@ -137,7 +137,7 @@ def export_npz(
         masks = np.lib.format.open_memmap(spool, mode="w+", dtype=np.uint8, shape=(n, 2, h, w))
         has_mask = np.zeros((n, 2), bool)
         scale = np.ones((n, 2, 2), np.float32)
-        with stream.begin("images", (n, 2, h, w, 3), np.uint8) as images:
+        with stream.begin("images", (n, 2, h, w, 3), np.dtype(np.uint8)) as images:
             for i, (im, mk, has, sc) in enumerate(load_views(arrays, root, sizes, image_size)):
                 if im.shape[1:3] != (h, w):
                     raise DatasetError(

@@ -255,7 +255,7 @@ class ImageSizes:
         """Raise :class:`DatasetError` naming ``path`` if ``size`` is not the expected one."""
         key = (session_path, view)
         if key not in self._sizes:
-            self._sizes[key] = self._rig_size(session_path, view) or tuple(size)
+            self._sizes[key] = self._rig_size(session_path, view) or (int(size[0]), int(size[1]))
         expected = self._sizes[key]
         if tuple(size) != expected:
             raise DatasetError(

@@ -292,7 +292,7 @@ def encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
     return out
 
 
-def decode_metadata(raw: Mapping[bytes | str, bytes | str] | None) -> dict[str, Any]:
+def decode_metadata(raw: Mapping[bytes, bytes] | Mapping[str, str] | None) -> dict[str, Any]:
     """Inverse of :func:`encode_metadata`: ``{"rig": dict, ..., "version": str}``.
 
     Keys outside the ``autolabel.`` namespace (``pandas``, ``huggingface``) are left out.

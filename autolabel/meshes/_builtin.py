@@ -78,7 +78,7 @@ def _envelope(shape: PhalanxShape, x: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return shape.half_width * common, shape.dorsal * common, shape.palmar * common * pulp
 
 
-def _section(shape: PhalanxShape, x: np.ndarray, phi: np.ndarray) -> np.ndarray:
+def _section(shape: PhalanxShape, x: np.ndarray | float, phi: np.ndarray) -> np.ndarray:
     """Surface points ``(..., 3)`` at stations ``x`` and section angles ``phi`` (broadcast).
 
     ``phi`` is measured in the ``y``–``z`` plane from ``+y`` (nail) toward ``+z``; the point is

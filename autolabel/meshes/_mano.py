@@ -165,7 +165,7 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
 
 def _segment(faces: np.ndarray, dominant: np.ndarray, tip: int, n_verts: int) -> np.ndarray:
     """Faces ``(F', 3)`` of the digit's distal phalanx (rule 1 of the module docstring)."""
-    keep = dominant[faces].all(axis=1)
+    keep: np.ndarray = np.asarray(dominant[faces].all(axis=1))
     while True:
         idx = np.nonzero(keep)[0]
         if not (faces[idx] == tip).any():

@@ -19,8 +19,8 @@ import jax
 import numpy as np
 
 from ..conventions import DIGITS, VIEWS
-from ..datasets import DatasetError, dataset_root, load, metadata
-from ..datasets._reader import read_mask, read_view_image, view_image_path
+from ..datasets import DatasetError, load, metadata
+from ..datasets._reader import dataset_root, read_mask, read_view_image, view_image_path
 from ..geometry import depth_of, project_points
 from ..meshes import Mesh, builtin
 from ..rasterizer import Camera, SilhouetteSettings, render_silhouette

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import VIEWS
-from ..datasets import safe_name
+from ..datasets._writer import safe_name
 from ..io import write_png
 from ..meshes import Mesh
 from ._fits import Fits, _fmt, fitted_rows, frame_overlays, load_fits, row_caption, select_frames, worst_frames
