@@ -150,7 +150,7 @@ class FitSettings:
     silhouette: SilhouetteSettings = SilhouetteSettings()
 
     def stage_losses(self) -> tuple[LossSettings, ...]:
-        """The loss weights of each stage, first to last."""
+        """Return the loss weights of each stage, first to last."""
         if self.stages.beta_final is None:
             return (self.loss,)
         final = dataclasses.replace(self.loss, beta=self.stages.beta_final, beta_vertex=self.stages.beta_final_vertex)
@@ -197,7 +197,7 @@ class FitOutput(eqx.Module):
 
 
 def result_name(code: int) -> str:
-    """The name of a :attr:`FitOutput.result` code (``"successful"``, ``"not_fitted"``, ...)."""
+    """Name a :attr:`FitOutput.result` code (``"successful"``, ``"not_fitted"``, ...)."""
     code = int(code)
     if code == -1:
         return "not_fitted"
@@ -279,7 +279,8 @@ def solve_frame(
     least_squares = method in ("lm", "gn")
     solver = _solver(settings.solver)
     tr = settings.tracking
-    prior = jnp.where(warm, 1.0, 0.0) * jnp.sqrt(jnp.asarray([tr.prior_per_rad2] * 3 + [tr.prior_per_mm2] * 3, jnp.float32))
+    weights = jnp.asarray([tr.prior_per_rad2] * 3 + [tr.prior_per_mm2] * 3, jnp.float32)
+    prior = jnp.where(warm, 1.0, 0.0) * jnp.sqrt(weights)
     tip = problem.mesh.tip
 
     def stage(state, stage_problem: FitProblem):
@@ -295,8 +296,8 @@ def solve_frame(
         y0 = jnp.zeros(6, jnp.float32)
         args, max_steps = (pose, offset), settings.solver.max_steps
         if least_squares:
-            sol = optx.least_squares(_dense_jacobian(fn), solver, y0, args, options={"jac": "fwd"},  # pyright: ignore[reportArgumentType]
-                                     max_steps=max_steps, throw=False)
+            sol = optx.least_squares(  # pyright: ignore[reportArgumentType]
+                _dense_jacobian(fn), solver, y0, args, options={"jac": "fwd"}, max_steps=max_steps, throw=False)
         else:
             sol = optx.minimise(fn, solver, y0, args, max_steps=max_steps, throw=False)  # pyright: ignore[reportArgumentType]
         # A stage that ran out of steps still improved the pose: keep its last iterate.
@@ -397,7 +398,7 @@ def fit_sequence(
     padded = eqx.tree_at(lambda f: f.valid, padded, _pad(frames.valid, total, fill=False))
     outs = []
     for start in range(0, total, per_call):
-        group = jax.tree.map(lambda x: x[start : start + per_call].reshape((lanes, C) + x.shape[1:]), padded)
+        group = jax.tree.map(lambda x, s=start: x[s : s + per_call].reshape((lanes, C) + x.shape[1:]), padded)
         out = _fit_runs(mesh, cameras, group, settings)
         outs.append(jax.tree.map(lambda x: x.reshape((per_call,) + x.shape[2:]), out))
     return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *outs)

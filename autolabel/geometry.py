@@ -69,7 +69,7 @@ def _ray_distance(X: np.ndarray, centre: np.ndarray, direction: np.ndarray) -> f
 
 
 def triangulate(cameras: Sequence, uv, min_ray_angle_deg: float = 0.1) -> tuple[np.ndarray | None, float]:
-    """The 3D point seen at pixels ``uv`` by ``cameras``: linear (DLT) triangulation.
+    """Find the 3D point seen at pixels ``uv`` by ``cameras``, by linear (DLT) triangulation.
 
     Each view's undistorted, normalised point ``x`` gives two rows ``x P₃ − P₁``,
     ``y P₃ − P₂`` of ``A X = 0`` with ``P = [R | t]`` (as ``cv2.triangulatePoints`` does for

@@ -52,7 +52,7 @@ class InitSettings:
 
 
 def default_axis(hand: str, digit: str) -> np.ndarray:
-    """The typical phalanx direction ``(3,)`` (unit, toward the tip) of a hand's digit.
+    """Return the typical phalanx direction ``(3,)`` (unit, toward the tip) of a hand's digit.
 
     An index finger reaches up the screen (``+y``); a thumb reaches across it from its
     hand's side, at 45° (a left thumb toward ``+x``).
@@ -83,7 +83,7 @@ def hypotheses(mesh_tip: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray, rolls
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _best_hypotheses(mesh: MeshArrays, cameras: Camera, views: ViewTargets, R, t, settings: FitSettings):
-    """The best hypothesis of each frame and its loss, frames ``(N, ...)``, hypotheses ``(N, K)``."""
+    """Score hypotheses ``(N, K)`` of frames ``(N, ...)``; return each frame's best and its loss."""
     poses = Pose.from_matrix(R, t)
     loss_settings = settings.stage_losses()[0]
 

@@ -25,7 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from . import __version__, settings as _settings
+from . import __version__
+from . import settings as _settings
 from ._progress import Progress
 from .conventions import VIEWS
 from .datasets import DatasetWriter, make_row, mesh_metadata
@@ -78,12 +79,12 @@ class LabelSettings:
             raise SettingsError(f"context must be >= 0, got {self.context}")
 
     def to_json(self) -> dict:
-        """These settings as JSON types (:func:`autolabel.settings.to_dict`)."""
+        """Return these settings as JSON types (:func:`autolabel.settings.to_dict`)."""
         return _settings.to_dict(self)
 
     @staticmethod
     def from_dict(data) -> LabelSettings:
-        """Settings from :meth:`to_json`'s output (unknown keys are errors that name them)."""
+        """Build settings from :meth:`to_json`'s output (unknown keys are errors that name them)."""
         return _settings.from_dict(LabelSettings, data)
 
 
@@ -125,8 +126,8 @@ def label_chunk(
     rig, fs = session.rig, settings.fit
     arrays = MeshArrays.from_mesh(mesh)
     cams = rig.stacked(VIEWS)
-    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh, settings.tips)
-             for s in stems]
+    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
+                           settings.tips) for s in stems]
     frames = frame_targets(preps, rig, session.hand, session.digit, arrays, fs, settings.init)
     out = fit_sequence(arrays, cams, frames, fs, lanes=run.lanes, run_length=settings.chunk + 2 * settings.context)
     ious, tip_proj = (np.asarray(x, np.float64) for x in measure_fits(out.pose, arrays, cams, frames.views,
@@ -145,8 +146,9 @@ def label_chunk(
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
-        base: dict[str, Any] = dict(session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
-                    digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
+        base: dict[str, Any] = dict(
+            session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
+            digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))

@@ -40,25 +40,25 @@ class QualitySettings:
     neighbours' labels some smoothing, and on noisy sessions tighter ones made more labels
     wrong than they caught.
 
-    Attributes:
-        min_iou: the fitted silhouette's IoU with the refined mask, in each view.
-        max_tip_error_px: distance between the projected 3D tip and the detected 2D tip.
-        max_jump_mm: a fitted tip farther than this from its fitted neighbours on both
-            sides (per frame at 30 fps, scaled by the session's fps) is an implausible jump;
-            a spike, not a fast motion, since a real motion stays near one neighbour.
-        max_trend_ratio, min_trend_mm: a fitted tip is an outlier when its distance from
-            the quadratic trend of its neighbours within ``trend_half_window`` frames
-            (leave-one-out; :func:`autolabel.smooth.trend_deviations`) exceeds
-            ``min_trend_mm`` and, standardized by its expected scatter, ``max_trend_ratio``
-            times the track's median. Relative, because fits of noisy masks scatter a few mm
-            without being outliers (their labels are what smoothing is for), while on clean
-            masks a 3 mm spike is one.
-        trend_half_window: neighbours each side for the trend.
-        max_label_sigma_mm: a label's expected 3D error, ``σ · sqrt(3 · Σ w²)``: the
-            track's fit scatter σ (per coordinate, :func:`autolabel.smooth.noise_sigma`
-            times ``SmoothSettings.sigma_factor``) through the smoother's weights ``w``
-            (:func:`autolabel.smooth.noise_gain`). High where the masks are poor and a
-            label rests on few fits: at a session's ends, beside rejected frames.
+    Attributes
+    ----------
+    min_iou : the fitted silhouette's IoU with the refined mask, in each view.
+    max_tip_error_px : distance between the projected 3D tip and the detected 2D tip.
+    max_jump_mm : a fitted tip farther than this from its fitted neighbours on both sides
+        (per frame at 30 fps, scaled by the session's fps) is an implausible jump; a spike,
+        not a fast motion, since a real motion stays near one neighbour.
+    max_trend_ratio, min_trend_mm : a fitted tip is an outlier when its distance from the
+        quadratic trend of its neighbours within ``trend_half_window`` frames (leave-one-out;
+        :func:`autolabel.smooth.trend_deviations`) exceeds ``min_trend_mm`` and,
+        standardized by its expected scatter, ``max_trend_ratio`` times the track's median.
+        Relative, because fits of noisy masks scatter a few mm without being outliers (their
+        labels are what smoothing is for), while on clean masks a 3 mm spike is one.
+    trend_half_window : neighbours each side for the trend.
+    max_label_sigma_mm : a label's expected 3D error, ``σ · sqrt(3 · Σ w²)``: the track's
+        fit scatter σ (per coordinate, :func:`autolabel.smooth.noise_sigma` times
+        ``SmoothSettings.sigma_factor``) through the smoother's weights ``w``
+        (:func:`autolabel.smooth.noise_gain`). High where the masks are poor and a label
+        rests on few fits: at a session's ends, beside rejected frames.
     """
 
     min_iou: float = 0.3
@@ -146,18 +146,19 @@ def quality_reasons(
 class TrackJudgement:
     """:func:`judge_track`'s verdict on a track of ``N`` consecutive frames.
 
-    Attributes:
-        reasons: per frame, why it is rejected (empty: accepted; unfitted frames: empty).
-        smoothed: ``(N,)`` the frames whose fits passed the fit checks and were smoothed.
-        tips: ``(N, 3)`` labels: the local polynomial of the ``smoothed`` frames, evaluated
-            at every frame (a rejected fit is replaced by what its neighbours predict),
-            each frame's own fit where there are too few neighbours or no smoothing.
-        half_window: the smoothing half-window chosen for the track.
-        label_sigma_mm: ``(N,)`` each label's expected 3D error (NaN where the track's
-            scatter can't be estimated).
+    Attributes
+    ----------
+    reasons : per frame, why it is rejected (empty: accepted; unfitted frames: empty).
+    smoothed : ``(N,)`` the frames whose fits passed the fit checks and were smoothed.
+    tips : ``(N, 3)`` labels: the local polynomial of the ``smoothed`` frames, evaluated at
+        every frame (a rejected fit is replaced by what its neighbours predict), each frame's
+        own fit where there are too few neighbours or no smoothing.
+    half_window : the smoothing half-window chosen for the track.
+    label_sigma_mm : ``(N,)`` each label's expected 3D error (NaN where the track's scatter
+        can't be estimated).
     """
 
-    reasons: list
+    reasons: list[list[str]]
     smoothed: np.ndarray
     tips: np.ndarray
     half_window: int
@@ -165,6 +166,7 @@ class TrackJudgement:
 
     @property
     def accepted(self) -> np.ndarray:
+        """``(N,)`` frames whose fit was smoothed and whose label passed every check."""
         return self.smoothed & np.array([not r for r in self.reasons], bool)
 
 
@@ -174,11 +176,18 @@ def judge_track(
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
-    Args:
-        tips: ``(N, 3)`` each frame's fitted tip (mm), consecutive frames.
-        fitted: ``(N,)`` frames with a fit (the others are ignored and get no reasons).
-        failures: per frame, the solver's outcome where it left no usable pose, else ``""``.
-        ious, tip_errors_px: ``(N, V)`` per view.
+    Parameters
+    ----------
+    tips : ``(N, 3)`` each frame's fitted tip (mm), consecutive frames.
+    fitted : ``(N,)`` frames with a fit (the others are ignored and get no reasons).
+    failures : per frame, the solver's outcome where it left no usable pose, else ``""``.
+    ious, tip_errors_px : ``(N, V)`` per view.
+    quality, smooth : the thresholds, and how the fits that pass are smoothed.
+    fps : the session's frame rate.
+
+    Returns
+    -------
+    :class:`TrackJudgement`.
     """
     tips = np.asarray(tips, np.float64)
     fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)

@@ -91,7 +91,7 @@ class PhoneGeometry:
         return self.screen_corners_mm.mean(0)
 
     def to_json(self) -> dict:
-        """The ``screen`` and ``phone`` objects of ``rig.json``."""
+        """Return the ``screen`` and ``phone`` objects of ``rig.json``."""
         return {
             "screen": {"size_px": list(self.screen_size_px), "size_mm": list(self.screen_size_mm),
                        "origin_mm": list(self.screen_origin_mm)},
@@ -100,7 +100,7 @@ class PhoneGeometry:
         }
 
     @staticmethod
-    def from_json(data: Mapping, source: str = "rig.json") -> "PhoneGeometry":
+    def from_json(data: Mapping, source: str = "rig.json") -> PhoneGeometry:
         """Read the optional ``screen`` and ``phone`` objects of a parsed ``rig.json``."""
         default = PhoneGeometry()
         kwargs = {}
@@ -154,18 +154,18 @@ class Rig:
         )
 
     def __getitem__(self, view: str) -> Camera:
-        """The camera of ``view``."""
+        """Return the camera of ``view``."""
         return self.cameras[view]
 
     def stacked(self, views: tuple[str, ...] = VIEWS) -> Camera:
-        """The named cameras stacked along a leading axis, for ``vmap`` over views."""
+        """Stack the named cameras along a leading axis, for ``vmap`` over views."""
         sizes = {self.cameras[v].image_size for v in views}
         if len(sizes) != 1:
             raise RigError(f"views {views} have different image sizes {sorted(sizes)}; cannot stack")
         return jax.tree.map(lambda *xs: jnp.stack(xs), *(self.cameras[v] for v in views))
 
     def to_json(self) -> dict:
-        """The parsed ``rig.json`` of this rig (schema :data:`SCHEMA`)."""
+        """Return the parsed ``rig.json`` of this rig (schema :data:`SCHEMA`)."""
         out = {}
         for name, cam in self.cameras.items():
             entry = {
@@ -230,10 +230,12 @@ def rig_from_json(data: Mapping, source: str = "rig.json", required: tuple[str, 
             raise RigError(f"{where}.dist: expected 4 or 5 finite coefficients (k1 k2 p1 p2 [k3]), got {dist.size}")
         R = _matrix(v["R"], (3, 3), f"{where}.R")
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-5):
-            raise RigError(f"{where}.R: not a rotation (R Rᵀ differs from I by {np.abs(R @ R.T - np.eye(3)).max():.2e})")
+            off = np.abs(R @ R.T - np.eye(3)).max()
+            raise RigError(f"{where}.R: not a rotation (R Rᵀ differs from I by {off:.2e})")
         det = np.linalg.det(R)
         if det < 0:
-            raise RigError(f"{where}.R: det R = {det:+.3f}; a mirrored view must be un-mirrored to a proper rotation (det +1)")
+            raise RigError(
+                f"{where}.R: det R = {det:+.3f}; a mirrored view must be un-mirrored to a proper rotation (det +1)")
         t = _matrix(v["t"], (3,), f"{where}.t")
         roi = v.get("roi")
         if roi is not None:

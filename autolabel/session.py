@@ -77,7 +77,8 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     if hand not in HANDS:
         raise SessionError(f"{path}: hand must be 'left' or 'right' (give --hand or session.json 'hand'), got {hand!r}")
     if digit not in DIGITS:
-        raise SessionError(f"{path}: digit must be 'thumb' or 'index' (give --digit or session.json 'digit'), got {digit!r}")
+        raise SessionError(
+            f"{path}: digit must be 'thumb' or 'index' (give --digit or session.json 'digit'), got {digit!r}")
     views_dir = path / "views"
     if preprocess and (path / "frames").is_dir() and not all((views_dir / v).is_dir() for v in VIEWS):
         preprocess_session(path, rig)
@@ -90,7 +91,8 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     if stems["rear"] != stems["top"]:
         only_r = sorted(set(stems["rear"]) - set(stems["top"]))[:5]
         only_t = sorted(set(stems["top"]) - set(stems["rear"]))[:5]
-        raise SessionError(f"{views_dir}: frame stems differ between views (only in rear: {only_r}, only in top: {only_t})")
+        raise SessionError(
+            f"{views_dir}: frame stems differ between views (only in rear: {only_r}, only in top: {only_t})")
     if not stems["rear"]:
         raise SessionError(f"{views_dir}: the session has no frames")
     has_masks = (path / "masks.npz").is_file() or all((path / "masks" / v).is_dir() for v in VIEWS)
@@ -101,7 +103,7 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
 
 
 def _session_json(path: Path) -> dict:
-    """The validated fields of an optional ``session.json`` (errors name the file and field)."""
+    """Read and validate an optional ``session.json`` (errors name the file and field)."""
     if not path.is_file():
         return {}
     try:
@@ -146,7 +148,8 @@ class MaskSource:
                 # Background model from the frames the session names as empty, else chosen.
                 step = 4
                 for v in VIEWS:
-                    names = list(session.no_finger_frames) or list(session.stems[: step * seg.max_background_frames : step])
+                    every = session.stems[: step * seg.max_background_frames : step]
+                    names = list(session.no_finger_frames) or list(every)
                     imgs = np.stack([read_rgb(session.path / "views" / v / f"{s}.png") for s in names])
                     frames = list(range(len(names))) if session.no_finger_frames else None
                     seg = seg.fit(imgs, v, frames=frames)
@@ -162,7 +165,8 @@ class MaskSource:
             else:
                 imgs = np.stack([read_rgb(self.session.path / "views" / v / f"{s}.png") for s in stems])
                 if imgs.shape[1:3] != (h, w):
-                    raise MaskError(f"{self.session.path / 'views' / v}: views are {imgs.shape[2]}×{imgs.shape[1]}, rig says {w}×{h}")
+                    raise MaskError(f"{self.session.path / 'views' / v}: views are {imgs.shape[2]}×{imgs.shape[1]}, "
+                                    f"rig says {w}×{h}")
                 got = dict(zip(stems, self.segmenter(imgs, v), strict=True))
             out[v] = {s: np.asarray(got.get(s, np.zeros((h, w), bool)), bool) for s in stems}
         return out

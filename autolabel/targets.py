@@ -98,7 +98,7 @@ def frame_targets(
     preps: Sequence[FramePrep], rig: Rig, hand: str, digit: str, mesh: MeshArrays,
     fit: FitSettings = FitSettings(), init: InitSettings = InitSettings(),
 ) -> FrameTargets:
-    """The fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity."""
+    """Build the fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity."""
     sil = fit.silhouette
     views = []
     for p in preps:
