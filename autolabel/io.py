@@ -16,6 +16,7 @@ Sizes are ``(width, height)`` in pixels, as in ``rig.json``; array shapes are ``
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import socket
@@ -26,7 +27,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
-from .errors import ImageReadError
+from .errors import AutolabelError, ImageReadError
 
 #: Still-image suffixes accepted as frames, views and masks (lower case).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -124,6 +125,24 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
 def image_size(image: np.ndarray) -> tuple[int, int]:
     """``(width, height)`` of an ``(H, W, ...)`` array, the order ``rig.json`` uses."""
     return int(image.shape[1]), int(image.shape[0])
+
+
+def read_json(path: str | os.PathLike, error: type[AutolabelError] = AutolabelError):
+    """Parse a JSON file; ``error`` (naming the file) when it is missing, not UTF-8 text or not JSON.
+
+    Returns
+    -------
+    The parsed value (any JSON type: callers check that it is what they expect).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: file not found")
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a UTF-8 text file") from None
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: not valid JSON ({e})") from None
 
 
 def temporary_path(final: str | os.PathLike) -> Path:

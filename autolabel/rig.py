@@ -30,7 +30,7 @@ import numpy as np
 
 from .conventions import VIEWS
 from .errors import RigError
-from .io import atomic_write_bytes
+from .io import atomic_write_bytes, read_json
 from .rasterizer import Camera
 
 __all__ = ["SCHEMA", "PhoneGeometry", "Rig", "RigError", "load_rig", "rig_from_json", "save_rig"]
@@ -253,11 +253,7 @@ def load_rig(path: str | os.PathLike, required: tuple[str, ...] = VIEWS) -> Rig:
     path = Path(path)
     if not path.is_file():
         raise RigError(f"{path}: rig file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise RigError(f"{path}: not valid JSON ({e})") from None
-    return rig_from_json(data, str(path), required)
+    return rig_from_json(read_json(path, RigError), str(path), required)
 
 
 def save_rig(rig: Rig, path: str | os.PathLike) -> None:

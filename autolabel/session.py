@@ -7,7 +7,6 @@ has them, else the segmenter's.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ import numpy as np
 
 from .conventions import DIGITS, HANDS, VIEWS
 from .errors import MaskError, SessionError
-from .io import list_images, read_rgb
+from .io import list_images, read_json, read_rgb
 from .preprocess import preprocess_session
 from .rig import Rig, load_rig
 from .segment import BackgroundSkinSegmenter, load_masks
@@ -106,12 +105,7 @@ def _session_json(path: Path) -> dict:
     """Read and validate an optional ``session.json`` (errors name the file and field)."""
     if not path.is_file():
         return {}
-    try:
-        meta = json.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError:
-        raise SessionError(f"{path}: not a UTF-8 text file") from None
-    except json.JSONDecodeError as e:
-        raise SessionError(f"{path}: not valid JSON ({e})") from None
+    meta = read_json(path, SessionError)
     if not isinstance(meta, dict):
         raise SessionError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     for key, allowed in (("hand", HANDS), ("digit", DIGITS)):

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..io import atomic_write_bytes, fsync_dir, temporary_path
+from ..io import atomic_write_bytes, fsync_dir, read_json, temporary_path
 from ._schema import (
     FORMAT,
     VIEWS,
@@ -101,11 +101,8 @@ def read_manifest(root: Path) -> dict[str, Any]:
     path = Path(root) / MANIFEST
     if not path.is_file():
         raise DatasetError(f"{root}: not an autolabel dataset (no {MANIFEST})")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if manifest.get("format") != FORMAT:
+    manifest = read_json(path, DatasetError)
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise DatasetError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT!r}")
     return manifest
 
