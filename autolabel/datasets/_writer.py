@@ -102,8 +102,9 @@ def read_manifest(root: Path) -> dict[str, Any]:
     if not path.is_file():
         raise DatasetError(f"{root}: not an autolabel dataset (no {MANIFEST})")
     manifest = read_json(path, DatasetError)
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DatasetError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+    if found != FORMAT:
+        raise DatasetError(f"{path}: format {found!r}, expected {FORMAT!r}")
     return manifest
 
 
