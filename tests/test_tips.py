@@ -17,18 +17,19 @@ The cut's figures are session pixel-count ratios per view: kept = |refined ∧ d
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
 import numpy as np
 import pytest
 
-from autolabel import synth, tips
+from autolabel import geometry, settings, synth, tips
+from autolabel.conventions import MIN_FINGER_AREA_PX, VIEWS
 from autolabel.meshes import builtin
 from autolabel.rig import load_rig
 
 COMBOS = [("left", "thumb"), ("right", "thumb"), ("left", "index"), ("right", "index")]
-VIEWS = ("rear", "top")
 N_FRAMES = 24  # one tap: down, press, up
 #: The combination whose rear view sees the phalanx nearly end-on (see the module docstring).
 END_ON = ("right", "thumb", "rear")
@@ -62,7 +63,7 @@ CONTOUR_ONLY = tips.TipSettings(vertex_min_px=None)
 
 
 def _evaluate(path, hand, digit):
-    """Detections (two-view θ) and truths for every frame and view of a session.
+    """Evaluate the detections (two-view θ) against the truth, every frame and view of a session.
 
     ``err_contour`` is the contour tip of steps 1-6 (vertex correction off) against the true
     contour tip; everything else is the final detection (with the correction).
@@ -353,7 +354,10 @@ def test_principal_axis_and_settings():
                          theta_px={"top": 30})
     assert s.direction("rear", "right", "index") == "right" and s.direction("rear", "left", "thumb") == "left"
     assert s.theta_for("top") == 30.0 and s.theta_for("rear") is None
-    hash(s)
+    same = tips.TipSettings(directions=[(("rear", "*", "*"), "left"), (("rear", "right", "*"), "right")],
+                            theta_px=[("top", 30.0)])
+    assert s == same and hash(s) == hash(same)  # mappings and pair lists are one value
+    assert s != tips.TipSettings(theta_px={"top": 31})
     d = tips.TipSettings()
     assert d.direction("rear", "left", "thumb") == "down-left" and d.direction("top", "right", "index") == "up"
     assert d.direction("rear", "right", "index") == "down"
@@ -363,16 +367,37 @@ def test_principal_axis_and_settings():
         tips.TipSettings(directions={("rear", "left", "thumb"): "left-right"})
     with pytest.raises(ValueError):
         tips.TipSettings(theta_px={"rear": -1})
+    with pytest.raises(ValueError):
+        tips.TipSettings(theta_factor=0.0)
+    with pytest.raises(ValueError):
+        tips.TipSettings(max_theta_ratio=0.5)
+    with pytest.raises(ValueError):
+        tips.TipSettings(max_ray_gap_mm=-1.0)
+    assert d.min_area_px == MIN_FINGER_AREA_PX
+
+
+def test_settings_round_trip():
+    """Settings written with ``settings.to_dict`` (JSON types) read back equal."""
+    for s in (
+        tips.TipSettings(),
+        tips.TipSettings(directions={("rear", "*", "*"): "left", ("top", "right", "index"): (0.3, -1.0)},
+                         theta_px={"top": 30, "rear": None}, theta_factor=1.25, vertex_min_px=None,
+                         chord_axis_views=("rear", "top"), max_ray_gap_mm=5.0, max_theta_ratio=2.0),
+    ):
+        back = settings.from_dict(tips.TipSettings, settings.to_dict(s))
+        assert back == s and hash(back) == hash(s)
 
 
 def test_theta_and_triangulation():
     rig = synth.paper_rig()
     point = np.array([4.0, -60.0, 12.0])
     uv = {v: synth.project_cv(rig[v], point[None])[0][0] for v in VIEWS}
-    X, gap = tips.triangulate(rig, uv)
+    cams = [rig[v] for v in VIEWS]
+    X, gap = geometry.triangulate(cams, np.stack([uv[v] for v in VIEWS]))
+    assert X is not None
     np.testing.assert_allclose(X, point, atol=1e-3)
     assert gap < 1e-3
-    X1, gap1 = tips.triangulate(rig, {"rear": uv["rear"], "top": None})
+    X1, gap1 = geometry.triangulate(cams, np.stack([uv["rear"], np.full(2, np.nan)]))
     assert X1 is None and np.isnan(gap1)
     for v in VIEWS:
         cam = rig[v]
@@ -385,9 +410,15 @@ def test_theta_and_triangulation():
     on_plane = np.array([4.0, -60.0, tips.SCREEN_REF_Z_MM])
     uv_top = synth.project_cv(top, on_plane[None])[0][0]
     assert np.isclose(tips.default_theta(top, 20.0, uv_top), tips.default_theta(top, 20.0, tip_mm=on_plane))
-    # The rear view's are too shallow for that: the screen centre's depth is used.
+    # The rear view's are too shallow for that: the typical tip's (the reference's) depth is used.
     rear = rig["rear"]
-    assert np.isclose(tips.default_theta(rear, 20.0, uv["rear"]), tips.default_theta(rear, 20.0))
+    ref = rig.phone.screen_centre_mm + (0.0, 0.0, tips.SCREEN_REF_Z_MM)
+    R, t, K = (np.asarray(a, float) for a in (rear.R, rear.t, rear.K))
+    expected = 1.1 * 0.5 * (K[0, 0] + K[1, 1]) * 20.0 / (R @ ref + t)[2]
+    assert np.isclose(tips.default_theta(rear, 20.0, uv["rear"], reference_mm=ref), expected)
+    assert np.isclose(tips.default_theta(rear, 20.0, reference_mm=ref), expected)
+    # Without a reference or a usable tip there is no depth: the fallback.
+    assert tips.default_theta(rear, 20.0, uv["rear"], fallback_px=33.0) == 33.0
     # A θ function of the tip is called with the tip found.
     seen = []
     r = tips.detect_tip(bar(), "rear", "left", "thumb", theta_px=lambda p: seen.append(p) or 9.0)
@@ -403,8 +434,58 @@ def test_single_view_theta_function(tmp_path):
     synth.make_session(path, "right", "index", motion="tap", n_frames=4, rgb=False)
     truth = synth.load_truth(path)
     rig = load_rig(path / "rig.json")
+    ref = rig.phone.screen_centre_mm + (0.0, 0.0, tips.SCREEN_REF_Z_MM)
     for i, masks in enumerate(_read_masks(path, 4)):
         for j, v in enumerate(VIEWS):
-            theta = functools.partial(tips.default_theta, rig[v], builtin("index").length_mm)
+            theta = functools.partial(tips.default_theta, rig[v], builtin("index").length_mm, reference_mm=ref)
             r = tips.detect_tip(masks[v], v, "right", "index", theta_px=theta)
             assert r.ok and np.hypot(*(r.tip_uv - truth.tip_2d[i, j])) < 3.0
+
+
+def test_single_view_theta_comes_from_the_rigs_phone(sessions):
+    """With one view, detect_tips takes the typical depth from ``rig.phone``'s screen centre."""
+    path = sessions["right", "index", False]["path"]
+    rig = load_rig(path / "rig.json")
+    length = builtin("index").length_mm
+    mask = _read_masks(path, 1)[0]["rear"]
+    phone = rig.phone
+    moved = dataclasses.replace(rig, phone=dataclasses.replace(
+        phone, screen_origin_mm=tuple(np.add(phone.screen_origin_mm, (0.0, -30.0, 0.0)))))
+    cam = rig["rear"]
+    R, t, K = (np.asarray(a, float) for a in (cam.R, cam.t, cam.K))
+    thetas = []
+    for r_, factor in ((rig, 1.1), (moved, 1.1), (rig, 1.3)):
+        results, X = tips.detect_tips({"rear": mask}, r_, "right", "index", length,
+                                      tips.TipSettings(theta_factor=factor))
+        assert X is None and results["rear"].ok
+        ref = r_.phone.screen_centre_mm + (0.0, 0.0, tips.SCREEN_REF_Z_MM)
+        # The rear view's rays are shallow, so θ is the reference's: factor · f · L / depth.
+        expected = factor * 0.5 * (K[0, 0] + K[1, 1]) * length / (R @ ref + t)[2]
+        assert np.isclose(results["rear"].theta_px, expected), (results["rear"].theta_px, expected)
+        thetas.append(results["rear"].theta_px)
+    assert thetas[1] < thetas[0] - 3.0  # a screen 30 mm farther from the rear camera: a smaller θ
+
+
+def test_theta_factor_reaches_the_vertex_correction(sessions):
+    """``TipSettings.theta_factor`` sets the tip cap's image radius that gates the correction."""
+    path = sessions[END_ON[0], END_ON[1], False]["path"]
+    rig = load_rig(path / "rig.json")
+    length = builtin(END_ON[1]).length_mm
+    corrected = {}
+    for factor in (0.05, 1.1, 1e3):
+        s = tips.TipSettings(theta_factor=factor)
+        n = 0
+        for masks in _read_masks(path, N_FRAMES):
+            # The same contour tips and θ for every factor: only the correction's gate differs.
+            contour, X = tips.detect_tips(masks, rig, END_ON[0], END_ON[1], length, CONTOUR_ONLY)
+            results, X2 = tips.correct_vertices(contour, rig, X, length, s)
+            if results[END_ON[2]].on_vertex:
+                n += 1
+            else:
+                assert X2 is X and all(results[v] is contour[v] for v in VIEWS)
+        corrected[factor] = n
+    # The default corrects most frames of this end-on view; a huge factor shrinks the cap's
+    # radius (0.34 / factor · θ) below any silhouette-tip shift, a tiny one accepts every shift.
+    assert corrected[1.1] >= N_FRAMES // 2, corrected
+    assert corrected[1e3] == 0, corrected
+    assert corrected[0.05] >= corrected[1.1], corrected
