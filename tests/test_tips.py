@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 
 import cv2
 import numpy as np
@@ -386,6 +387,7 @@ def test_settings_round_trip():
     ):
         back = settings.from_dict(tips.TipSettings, settings.to_dict(s))
         assert back == s and hash(back) == hash(s)
+        assert settings.from_dict(tips.TipSettings, json.loads(json.dumps(settings.to_dict(s)))) == s
 
 
 def test_theta_and_triangulation():
