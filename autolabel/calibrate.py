@@ -33,16 +33,16 @@ Uses the OpenCV >= 4.7 ArUco API (``CharucoDetector``, ``ArucoDetector``,
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence, Union
 
 import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import CalibrationError
 from .conventions import VIEWS
+from .errors import CalibrationError
 from .rasterizer import Camera
 from .rig import PhoneGeometry, Rig, load_rig, save_rig
 
@@ -56,14 +56,12 @@ __all__ = [
 ]
 
 #: An image as an array (gray, RGB or RGBA) or the path of an image file.
-ImageLike = Union[np.ndarray, str, os.PathLike]
+ImageLike = np.ndarray | str | os.PathLike
 
 #: The default phone whose screen shows the markers: the paper's (a Pixel 3).
 _PHONE = PhoneGeometry()
 BOARD_FILE = "charuco_board.png"
 SCREEN_FILE = "screen_markers.png"
-
-
 
 
 # --------------------------------------------------------------------------- specs
@@ -124,6 +122,7 @@ class BoardSpec:
 
     @property
     def marker_ids(self) -> range:
+        """The board's marker ids, ``0 .. n_markers - 1``."""
         return range(self.n_markers)
 
 
@@ -197,13 +196,15 @@ class ScreenMarkers:
 
     @property
     def mm_per_px(self) -> tuple[float, float]:
+        """Screen pixel pitch ``(x, y)`` in mm."""
         return self.screen_mm[0] / self.screen_px[0], self.screen_mm[1] / self.screen_px[1]
 
 
 @dataclass(frozen=True)
 class Thresholds:
-    """When a view's calibration is refused. Defaults follow common practice for
-    sub-pixel corner detectors; loosen them knowingly.
+    """When a view's calibration is refused.
+
+    Defaults follow common practice for sub-pixel corner detectors; loosen them knowingly.
 
     Parameters
     ----------
@@ -252,6 +253,7 @@ class IntrinsicsSettings:
 
     @property
     def flags(self) -> int:
+        """The ``cv2.calibrateCamera`` flags of these settings."""
         return (cv2.CALIB_FIX_K3 if self.fix_k3 else 0) | (
             cv2.CALIB_ZERO_TANGENT_DIST if self.zero_tangential else 0
         )
@@ -272,15 +274,18 @@ def _check_ids_apart(board: BoardSpec, markers: ScreenMarkers) -> None:
 
 
 def charuco_board(spec: BoardSpec) -> cv2.aruco.CharucoBoard:
-    """The OpenCV board object. Its frame: origin at the board's top-left corner, x right,
-    y down, z = 0 on the board, in mm."""
+    """Build the OpenCV board object.
+
+    Its frame: origin at the board's top-left corner, x right, y down, z = 0 on the board,
+    in mm.
+    """
     return cv2.aruco.CharucoBoard(
         tuple(spec.squares), float(spec.square_mm), float(spec.marker_mm), _dictionary(spec.dictionary)
     )
 
 
 def board_image(spec: BoardSpec, px_per_mm: float, margin_mm: float = 0.0) -> np.ndarray:
-    """A printable image of the board.
+    """Render a printable image of the board.
 
     Parameters
     ----------
@@ -351,8 +356,11 @@ def _marker_origins_px(spec: ScreenMarkers) -> dict[int, tuple[int, int]]:
 
 
 def screen_marker_image(spec: ScreenMarkers) -> np.ndarray:
-    """The ``(height, width)`` uint8 image to show full-screen on the phone (black markers
-    on white), at the screen's native resolution so that no scaling moves the markers."""
+    """Render the ``(height, width)`` uint8 image to show full-screen on the phone.
+
+    Black markers on white, at the screen's native resolution so that no scaling moves the
+    markers.
+    """
     w, h = spec.screen_px
     img = np.full((h, w), 255, np.uint8)
     dictionary = _dictionary(spec.dictionary)
@@ -364,7 +372,7 @@ def screen_marker_image(spec: ScreenMarkers) -> np.ndarray:
 
 
 def marker_corners_phone(spec: ScreenMarkers) -> dict[int, np.ndarray]:
-    """The phone-frame corners (mm) of each displayed marker, by id.
+    """Compute the phone-frame corners (mm) of each displayed marker, by id.
 
     Returns ``{id: (4, 3) float64}`` in ArUco's corner order as seen on the screen image:
     top-left, top-right, bottom-right, bottom-left. A marker's outer corner is a pixel
@@ -441,13 +449,14 @@ class BoardDetection:
 
     @property
     def ok(self) -> bool:
+        """Whether the image is usable (``reason`` is empty)."""
         return not self.reason
 
 
 def detect_board(image: np.ndarray, spec: BoardSpec, min_corners: int = 6) -> BoardDetection:
-    """Find the ChArUco board's inner corners in one image, to sub-pixel precision
-    (OpenCV's, then ``cornerSubPix`` with a window fitted to the board's squares).
+    """Find the ChArUco board's inner corners in one image, to sub-pixel precision.
 
+    OpenCV's detection, then ``cornerSubPix`` with a window fitted to the board's squares.
     Returns a :class:`BoardDetection`; when fewer than ``min_corners`` corners are found,
     or they lie on one line, its ``reason`` says so (failure is a value here).
     """
@@ -494,8 +503,14 @@ def _polish_saddles(gray: np.ndarray, corners: np.ndarray, spec: BoardSpec) -> n
 
 @dataclass(frozen=True)
 class MarkerDetection:
-    """Screen markers found in one image: ``ids (M,)``, ``corners_px (M, 4, 2)`` (ArUco
-    order TL, TR, BR, BL), and ``other_ids``: decoded ids that are not screen markers."""
+    """Screen markers found in one image.
+
+    Attributes
+    ----------
+    ids : ``(M,)`` the screen markers' ids.
+    corners_px : ``(M, 4, 2)`` their corners (ArUco order TL, TR, BR, BL).
+    other_ids : decoded ids that are not screen markers.
+    """
 
     ids: np.ndarray
     corners_px: np.ndarray
@@ -575,7 +590,7 @@ def _names(images: Sequence[ImageLike], names: Sequence[str] | None) -> list[str
 
 
 def _read(image: ImageLike) -> tuple[np.ndarray | None, str]:
-    """An array, or ``(None, reason)`` for a file that cannot be read."""
+    """Read an image: ``(array, "")``, or ``(None, reason)`` for a file that cannot be read."""
     if not isinstance(image, (str, os.PathLike)):
         return np.asarray(image), ""
     path = Path(image)
@@ -622,7 +637,7 @@ def calibrate_intrinsics(
     labels = _names(images, names)
     detections: dict[str, BoardDetection] = {}
     skipped: dict[str, str] = {}
-    for label, image in zip(labels, images):
+    for label, image in zip(labels, images, strict=True):
         img, reason = _read(image)
         if img is None:
             skipped[label] = reason
@@ -655,7 +670,7 @@ def calibrate_intrinsics(
     dist = np.concatenate([dist, np.zeros(max(0, 5 - dist.size))])[:5]
 
     per_image, all_res = {}, []
-    for label, o, p, rv, tv in zip(detections, obj, img_pts, rvecs, tvecs):
+    for label, o, p, rv, tv in zip(detections, obj, img_pts, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(o, rv, tv, K, dist)
         res = proj.reshape(-1, 2) - p
         per_image[label] = _rms(res)
@@ -880,7 +895,8 @@ def calibrate_view(
 
     Raises
     ------
-    CalibrationError naming the view, the file and why.
+    CalibrationError
+        Naming the view, the file and why.
     """
     _check_ids_apart(board_spec, markers_spec)
     try:
@@ -992,8 +1008,7 @@ def calibrate_folder(
     rois: Mapping[str, np.ndarray | None] | None = None,
     settings: IntrinsicsSettings = IntrinsicsSettings(),
 ) -> tuple[Rig, dict]:
-    """Calibrate from ``folder/{view}/board_*.png`` and ``folder/{view}/screen.png``, and
-    write ``rig.json``.
+    """Calibrate from ``folder/{view}/board_*.png`` and ``folder/{view}/screen.png``; write ``rig.json``.
 
     Board images that cannot be read or show no board are skipped, with a warning in the
     report; the calibration fails only when too few remain. The written rig is read back

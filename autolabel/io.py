@@ -20,8 +20,8 @@ import os
 import re
 import socket
 import uuid
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import cv2
 import numpy as np
@@ -37,10 +37,8 @@ VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 PNG_COMPRESSION = 1
 
 
-
-
 def list_images(folder: str | os.PathLike) -> dict[str, Path]:
-    """The image files of a folder by stem, in stem order.
+    """List the image files of a folder by stem, in stem order.
 
     Parameters
     ----------
@@ -53,8 +51,9 @@ def list_images(folder: str | os.PathLike) -> dict[str, Path]:
 
     Raises
     ------
-    ImageReadError if two files share a stem (``000001.png`` and ``000001.jpg``): which
-    one is meant cannot be decided.
+    ImageReadError
+        If two files share a stem (``000001.png`` and ``000001.jpg``): which one is meant
+        cannot be decided.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -97,7 +96,8 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 
     Raises
     ------
-    ImageReadError naming the file when it cannot be read or decoded.
+    ImageReadError
+        Naming the file when it cannot be read or decoded.
     """
     bgr = _decode(Path(path), cv2.IMREAD_COLOR)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -112,7 +112,8 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
 
     Raises
     ------
-    ImageReadError naming the file when it cannot be read or decoded.
+    ImageReadError
+        Naming the file when it cannot be read or decoded.
     """
     image = _decode(Path(path), cv2.IMREAD_UNCHANGED)
     if image.ndim == 3:
@@ -127,7 +128,7 @@ def image_size(image: np.ndarray) -> tuple[int, int]:
 
 
 def temporary_path(final: str | os.PathLike) -> Path:
-    """A hidden name beside ``final`` for writing it atomically: ``.<name>.tmp-<host>-<pid>-<random>``.
+    """Name a hidden file beside ``final`` for writing it atomically: ``.<name>.tmp-<host>-<pid>-<random>``.
 
     Unique across processes and hosts sharing a file system, so concurrent writers never
     collide; the dot keeps it out of :func:`list_images` and of pyarrow's dataset discovery.
@@ -205,8 +206,9 @@ def read_rgb_stack(paths: Iterable[str | os.PathLike]) -> np.ndarray:
 
     Raises
     ------
-    ImageReadError naming the first file that cannot be read or whose size differs from the
-    first file's.
+    ImageReadError
+        Naming the first file that cannot be read or whose size differs from the first
+        file's.
     """
     images, first = [], None
     for path in paths:

@@ -45,25 +45,26 @@ __all__ = ["FitProblem", "LossSettings", "ViewTargets", "choose_window", "matche
 class LossSettings:
     """Weights of the general loss (5) and the silhouette weight map.
 
-    Attributes:
-        alpha: weight of the distribution-alignment loss (3).
-        beta: weight of the tip-distance loss (4), per px².
-        weight: ``"paper"`` for equation (2); ``"tip"`` for ``1 + tip_gain · exp(−d²/2θ_t²)``
-            with ``θ_t = θ / 3``, which stresses the tip end where the label is read.
-        tip_gain: the peak extra weight of the ``"tip"`` map.
-        target: ``"matched"`` compares the silhouette with the mask's boundary drawn with
-            the same soft profile (:func:`matched_target`); ``"binary"`` with the 0/1 mask
-            itself, as the paper does. A closed mesh puts two layers on its contour, so
-            its soft silhouette is 0.75 on the true boundary and ~1 px wider at 0.5
-            (σ = 1): against a binary mask the optimum shrinks the silhouette, tilting and
-            pushing the phalanx away from the cameras by about a millimetre.
-        beta_vertex: the tip weight in views whose 2D tip is the projected tip vertex rather
-            than a contour point (:attr:`ViewTargets.tip_on_vertex`); ``None``: ``beta``.
-        uncertain_beyond: finger pixels (of the mask before the θ cut) farther than this
-            fraction of θ from the tip are left out of every term: whether they belong to
-            the distal phalanx is exactly what the cut guesses, and fitting the cut's arc
-            tilted the fits by ~8° and moved tips by ~0.5 mm on synthetic sessions.
-            ``None`` fits the refined mask everywhere, as the paper does.
+    Attributes
+    ----------
+    alpha : weight of the distribution-alignment loss (3).
+    beta : weight of the tip-distance loss (4), per px².
+    weight : ``"paper"`` for equation (2); ``"tip"`` for ``1 + tip_gain · exp(−d²/2θ_t²)``
+        with ``θ_t = θ / 3``, which stresses the tip end where the label is read.
+    tip_gain : the peak extra weight of the ``"tip"`` map.
+    target : ``"matched"`` compares the silhouette with the mask's boundary drawn with
+        the same soft profile (:func:`matched_target`); ``"binary"`` with the 0/1 mask
+        itself, as the paper does. A closed mesh puts two layers on its contour, so
+        its soft silhouette is 0.75 on the true boundary and ~1 px wider at 0.5
+        (σ = 1): against a binary mask the optimum shrinks the silhouette, tilting and
+        pushing the phalanx away from the cameras by about a millimetre.
+    beta_vertex : the tip weight in views whose 2D tip is the projected tip vertex rather
+        than a contour point (:attr:`ViewTargets.tip_on_vertex`); ``None``: ``beta``.
+    uncertain_beyond : finger pixels (of the mask before the θ cut) farther than this
+        fraction of θ from the tip are left out of every term: whether they belong to
+        the distal phalanx is exactly what the cut guesses, and fitting the cut's arc
+        tilted the fits by ~8° and moved tips by ~0.5 mm on synthetic sessions.
+        ``None`` fits the refined mask everywhere, as the paper does.
     """
 
     alpha: float = 1.0
@@ -84,32 +85,33 @@ class LossSettings:
 class ViewTargets(eqx.Module):
     """One view's fitting targets on the window's samples (leading axes allowed).
 
-    Attributes:
-        mask: ``(S, S)`` refined mask box-averaged onto the samples, in ``[0, 1]``.
-        weight: ``(S, S)`` the weight map ``w`` at the samples.
-        care: ``(S, S)`` 1 where the samples count, 0 where the target is uncertain.
-        origin: ``(2,)`` view-pixel position of sample ``[0, 0]``.
-        scale: ``()`` sample pitch in view px.
-        tip: ``(2,)`` the detected 2D tip (view px).
-        tip_valid: ``()`` 1.0 where the tip was found, else 0.0.
-        tip_on_vertex: ``()`` 1.0 where the tip is the projected tip vertex (see
-            :attr:`autolabel.tips.TipResult.on_vertex`), else 0.0.
-        col_target, row_target: ``(S,)`` the mask's column (row) sums over the whole view
-            height (width), summed over each sample's ``scale`` columns (rows).
-        constant: ``()`` the part of ``L_sil + α L_dist`` that the window cannot change.
-        image_size: ``(W, H)`` of the view (static).
+    Attributes
+    ----------
+    mask : ``(S, S)`` refined mask box-averaged onto the samples, in ``[0, 1]``.
+    weight : ``(S, S)`` the weight map ``w`` at the samples.
+    care : ``(S, S)`` 1 where the samples count, 0 where the target is uncertain.
+    origin : ``(2,)`` view-pixel position of sample ``[0, 0]``.
+    scale : ``()`` sample pitch in view px.
+    tip : ``(2,)`` the detected 2D tip (view px).
+    tip_valid : ``()`` 1.0 where the tip was found, else 0.0.
+    tip_on_vertex : ``()`` 1.0 where the tip is the projected tip vertex (see
+        :attr:`autolabel.tips.TipResult.on_vertex`), else 0.0.
+    col_target, row_target : ``(S,)`` the mask's column (row) sums over the whole view
+        height (width), summed over each sample's ``scale`` columns (rows).
+    constant : ``()`` the part of ``L_sil + α L_dist`` that the window cannot change.
+    image_size : ``(W, H)`` of the view (static).
     """
 
     mask: Float[Array, "S S"]
     weight: Float[Array, "S S"]
     care: Float[Array, "S S"]
-    origin: Float[Array, "2"]
+    origin: Float[Array, " 2"]
     scale: Float[Array, ""]
-    tip: Float[Array, "2"]
+    tip: Float[Array, " 2"]
     tip_valid: Float[Array, ""]
     tip_on_vertex: Float[Array, ""]
-    col_target: Float[Array, "S"]
-    row_target: Float[Array, "S"]
+    col_target: Float[Array, " S"]
+    row_target: Float[Array, " S"]
     constant: Float[Array, ""]
     image_size: tuple[int, int] = eqx.field(static=True)
 
@@ -117,7 +119,7 @@ class ViewTargets(eqx.Module):
 def weight_map(
     u: np.ndarray, v: np.ndarray, tip_uv, theta_px: float, settings: LossSettings
 ) -> np.ndarray:
-    """The silhouette weight ``w`` of equation (2) (or the ``"tip"`` variant) at pixels ``(u, v)``."""
+    """Compute the silhouette weight ``w`` of equation (2) (or the ``"tip"`` variant) at pixels ``(u, v)``."""
     if tip_uv is None or not np.all(np.isfinite(tip_uv)):
         return np.ones_like(u, dtype=np.float32)
     d = np.hypot(u - tip_uv[0], v - tip_uv[1])
@@ -129,7 +131,7 @@ def weight_map(
 
 
 def matched_target(mask: np.ndarray, sigma: float) -> np.ndarray:
-    """The binary ``mask`` re-drawn with a closed mesh's soft contour profile, ``(H, W)`` float32.
+    """Re-draw the binary ``mask`` with a closed mesh's soft contour profile, ``(H, W)`` float32.
 
     With ``d`` the distance from a pixel centre to the mask boundary (signed, + inside),
     ``D = sigmoid(±d²/σ)`` and the value is ``1 − (1 − D)²``: the two layers (front and
@@ -250,8 +252,8 @@ def prepare_view(
 
 def render_view(
     pose: Pose, mesh: MeshArrays, camera: Camera, target: ViewTargets, sil: SilhouetteSettings
-) -> tuple[Float[Array, "S S"], Float[Array, "2"]]:
-    """The window's soft silhouette ``(S, S)`` and the projected tip vertex ``(2,)`` for one view."""
+) -> tuple[Float[Array, "S S"], Float[Array, " 2"]]:
+    """Render the window's soft silhouette ``(S, S)`` and the projected tip vertex ``(2,)`` for one view."""
     uv, depth = project(camera, pose.apply(mesh.vertices))
     A = soft_silhouette(uv, mesh.faces, target.origin, sil, depth, target.scale)
     tip_uv, _ = project(camera, pose.apply(mesh.tip))
@@ -259,7 +261,7 @@ def render_view(
 
 
 def view_residuals(
-    A: Float[Array, "S S"], tip_uv: Float[Array, "2"], target: ViewTargets, settings: LossSettings
+    A: Float[Array, "S S"], tip_uv: Float[Array, " 2"], target: ViewTargets, settings: LossSettings
 ) -> Float[Array, " R"]:
     """Residuals of one view: silhouette ``S²``, distribution ``2S``, tip ``2``."""
     s = target.scale
@@ -305,7 +307,7 @@ class FitProblem(eqx.Module):
     silhouette: SilhouetteSettings = eqx.field(static=True)
 
     def with_settings(self, settings: LossSettings, silhouette: SilhouetteSettings | None = None) -> FitProblem:
-        """The same problem with other loss weights (and silhouette settings)."""
+        """Return the same problem with other loss weights (and silhouette settings)."""
         return FitProblem(self.mesh, self.cameras, self.targets, settings, silhouette or self.silhouette)
 
     def render(self, pose: Pose) -> tuple[Float[Array, "V S S"], Float[Array, "V 2"]]:
@@ -318,7 +320,7 @@ class FitProblem(eqx.Module):
         return jax.vmap(lambda a, u, t: view_residuals(a, u, t, self.settings))(A, tip_uv, self.targets).ravel()
 
     def loss(self, pose: Pose) -> Float[Array, ""]:
-        """The scalar general loss ``L`` of equation (5), constants included."""
+        """Compute the scalar general loss ``L`` of equation (5), constants included."""
         r = self.residuals(pose)
         return jnp.sum(r * r) + jnp.sum(self.targets.constant)
 

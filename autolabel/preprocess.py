@@ -38,9 +38,10 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -57,8 +58,6 @@ _EDGE_TOL_PX = 1e-3
 _MIN_AREA_PX2 = 1.0
 #: |sin| of a corner angle below this is a straight (degenerate) corner.
 _MIN_SIN_ANGLE = 1e-3
-
-
 
 
 class FrameError(UserWarning):
@@ -118,7 +117,7 @@ def _frame_files(source: Path) -> tuple[str, Any]:
 
 
 def count_frames(source: str | os.PathLike) -> int | None:
-    """Number of frames :func:`iter_frames` will try, or ``None`` for a video.
+    """Count the frames :func:`iter_frames` will try, or return ``None`` for a video.
 
     (A video's length is only known for certain by decoding it.)
     """
@@ -151,8 +150,9 @@ def iter_frames(
 
     Raises
     ------
-    PreprocessError when ``source`` holds no frames, holds both images and a video, or the
-    video cannot be opened at all.
+    PreprocessError
+        When ``source`` holds no frames, holds both images and a video, or the video cannot
+        be opened at all.
 
     Examples
     --------
@@ -216,7 +216,7 @@ def _iter_video(path: Path, report, skip) -> Iterator[tuple[str, np.ndarray]]:
 
 
 def view_corners(size: tuple[int, int]) -> np.ndarray:
-    """The outer corners of a ``(w, h)`` view in pixel-centre coordinates, ROI order.
+    """Return the outer corners of a ``(w, h)`` view in pixel-centre coordinates, ROI order.
 
     Returns
     -------
@@ -269,10 +269,11 @@ def check_roi(roi, frame_size: tuple[int, int], where: str = "roi") -> np.ndarra
 
     Raises
     ------
-    PreprocessError when the ROI is not four finite points, a corner lies outside the frame
-    (``[-0.5, W - 0.5] × [-0.5, H - 0.5]``), the quad is degenerate (area < 1 px², a side
-    < 1 px, three corners in a line), self-intersecting (corners out of order) or concave.
-    Either orientation is accepted (see :func:`roi_is_mirrored`).
+    PreprocessError
+        When the ROI is not four finite points, a corner lies outside the frame
+        (``[-0.5, W - 0.5] × [-0.5, H - 0.5]``), the quad is degenerate (area < 1 px², a side
+        < 1 px, three corners in a line), self-intersecting (corners out of order) or concave.
+        Either orientation is accepted (see :func:`roi_is_mirrored`).
     """
     try:
         quad = np.asarray(roi, np.float64)
@@ -376,6 +377,7 @@ class PreprocessReport:
 
     @property
     def ok(self) -> bool:
+        """Whether every frame could be used (no ``failures``)."""
         return not self.failures
 
 
@@ -399,7 +401,7 @@ def preprocess_session(
     ----------
     session_dir : the session folder (DESIGN.md). Raw frames are read from
         ``SESSION/frames/`` (images, or one video file).
-    rig : a :class:`~autolabel.rasterizer.Rig`, or the path of a ``rig.json``; default
+    rig : a :class:`~autolabel.rig.Rig`, or the path of a ``rig.json``; default
         ``SESSION/rig.json``. Every view needs a ``roi``; its camera's ``image_size`` is
         the view size.
     progress : called as ``progress(frames_done, total)`` after each frame (``total`` is
@@ -415,9 +417,11 @@ def preprocess_session(
 
     Raises
     ------
-    PreprocessError naming the rig file and view when a view has no ROI or its ROI does
-    not fit the frames, or naming the frames folder when it holds no usable frames.
-    ``RigError`` for an unreadable ``rig.json``.
+    PreprocessError
+        Naming the rig file and view when a view has no ROI or its ROI does not fit the
+        frames, or naming the frames folder when it holds no usable frames.
+    RigError
+        For an unreadable ``rig.json``.
     """
     t0 = time.perf_counter()
     session = Path(session_dir)

@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Mapping, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -35,8 +36,6 @@ MASKS_NPZ = "masks.npz"
 #: phalanx seen from either mirror covers several hundred pixels, while sensor noise and
 #: compression specks left after morphology are a few tens at most.
 MIN_FINGER_AREA_PX = 50
-
-
 
 
 class MaskWarning(UserWarning):
@@ -63,7 +62,9 @@ class Segmenter(Protocol):
     it checks the shape and converts to ``bool``.
     """
 
-    def __call__(self, views: np.ndarray, view: str) -> np.ndarray: ...
+    def __call__(self, views: np.ndarray, view: str) -> np.ndarray:
+        """Return the ``(N, H, W)`` masks of ``views``, nonzero = finger."""
+        ...
 
 
 def run_segmenter(segmenter: Segmenter, views: np.ndarray, view: str) -> np.ndarray:
@@ -81,7 +82,8 @@ def run_segmenter(segmenter: Segmenter, views: np.ndarray, view: str) -> np.ndar
 
     Raises
     ------
-    ValueError naming the segmenter when the masks do not have shape ``(N, H, W)``.
+    ValueError
+        Naming the segmenter when the masks do not have shape ``(N, H, W)``.
     """
     views = np.asarray(views)
     if views.ndim != 4 or views.shape[-1] != 3:
@@ -126,8 +128,9 @@ def load_masks(
 
     Raises
     ------
-    MaskError naming the file (and key) when a mask is unreadable, has the wrong size
-    (expected vs actual ``w×h``), or the npz is malformed.
+    MaskError
+        Naming the file (and key) when a mask is unreadable, has the wrong size (expected vs
+        actual ``w×h``), or the npz is malformed.
     """
     session = Path(session_dir)
     folder, npz = session / MASKS_DIR, session / MASKS_NPZ
@@ -140,7 +143,7 @@ def load_masks(
         masks = _masks_from_folder(folder / view, want)
     if size is not None:
         expected = (int(size[1]), int(size[0]))
-        for stem, (mask, where) in masks.items():
+        for mask, where in masks.values():
             if mask.shape != expected:
                 raise MaskError(f"{where}: mask is {_fmt_size(mask.shape)}, expected "
                                 f"{_fmt_size(expected)} (w×h) for view {view!r}")
@@ -234,6 +237,7 @@ class MaskQuality:
 
     @property
     def ok(self) -> bool:
+        """Whether the mask raised no warning."""
         return not self.warning
 
 
@@ -299,6 +303,7 @@ class BackgroundModel:
 
     @property
     def size(self) -> tuple[int, int]:
+        """The view's ``(w, h)`` in pixels."""
         return int(self.median_lab.shape[1]), int(self.median_lab.shape[0])
 
 
@@ -416,7 +421,7 @@ def _disk(diameter_px: int) -> np.ndarray:
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """The mask with every enclosed background region filled (``(H, W)`` bool)."""
+    """Fill every enclosed background region of the mask (``(H, W)`` bool)."""
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out = np.zeros(mask.shape, np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=cv2.FILLED)
@@ -539,8 +544,8 @@ class BackgroundSkinSegmenter:
     max_background_frames: int = 16
     backgrounds: Mapping[str, BackgroundModel] | None = field(default=None, compare=False, repr=False)
 
-    def fit(self, views: np.ndarray, view: str, frames: Sequence[int] | None = None) -> "BackgroundSkinSegmenter":
-        """A copy holding a background model for ``view``.
+    def fit(self, views: np.ndarray, view: str, frames: Sequence[int] | None = None) -> BackgroundSkinSegmenter:
+        """Return a copy holding a background model for ``view``.
 
         Parameters
         ----------

@@ -31,13 +31,14 @@ from .rasterizer import so3_exp, so3_log
 class SmoothSettings:
     """How fitted tracks are smoothed.
 
-    Attributes:
-        half_windows: candidate half-windows (frames each side); the one of least estimated
-            risk is used. ``(0,)`` disables smoothing.
-        order: degree of the local polynomial.
-        sigma_factor: the noise level used is this multiple of :func:`noise_sigma`. Fits
-            warm-started under a temporal prior err alike in consecutive frames, which
-            hides part of the noise from differences (by ~20 % on noisy synthetic sessions).
+    Attributes
+    ----------
+    half_windows : candidate half-windows (frames each side); the one of least estimated
+        risk is used. ``(0,)`` disables smoothing.
+    order : degree of the local polynomial.
+    sigma_factor : the noise level used is this multiple of :func:`noise_sigma`. Fits
+        warm-started under a temporal prior err alike in consecutive frames, which
+        hides part of the noise from differences (by ~20 % on noisy synthetic sessions).
     """
 
     half_windows: tuple[int, ...] = (0, 2, 3, 4, 5, 6)
@@ -120,7 +121,7 @@ def smoothing_risk(values: np.ndarray, ok: np.ndarray, half_window: int, sigma: 
 
 
 def choose_half_window(values: np.ndarray, ok: np.ndarray, settings: SmoothSettings = SmoothSettings()) -> int:
-    """The candidate half-window of least estimated risk (0 where σ can't be estimated)."""
+    """Choose the candidate half-window of least estimated risk (0 where σ can't be estimated)."""
     sigma = settings.sigma_factor * noise_sigma(values, ok)
     if not np.isfinite(sigma):
         return 0
@@ -128,7 +129,9 @@ def choose_half_window(values: np.ndarray, ok: np.ndarray, settings: SmoothSetti
     return int(settings.half_windows[int(np.nanargmin(risks))]) if np.any(np.isfinite(risks)) else 0
 
 
-def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False) -> np.ndarray:
+def smooth_track(
+    values: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False
+) -> np.ndarray:
     """``values (N, D)`` with every ``ok`` frame replaced by its local polynomial fit.
 
     With ``fill``, frames not ``ok`` get the value their ``ok`` neighbours predict too
@@ -143,9 +146,9 @@ def smooth_track(values: np.ndarray, ok: np.ndarray, half_window: int, order: in
 
 
 def noise_gain(ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False) -> np.ndarray:
-    """``Σ_j w_j²`` per frame ``(N,)``: the factor by which smoothing scales the variance of
-    independent noise (1 where a frame is left as it was).
+    """Compute ``Σ_j w_j²`` per frame ``(N,)``, the factor by which smoothing scales noise variance.
 
+    It is the factor for independent noise, 1 where a frame is left as it was.
     ``σ · sqrt(noise_gain)`` is then a smoothed value's standard error per coordinate, for
     fits whose errors scatter independently with standard deviation ``σ``. ``fill`` as for
     :func:`smooth_track`.
@@ -177,7 +180,7 @@ def smooth_rotations(
         means.append(w @ logs[k : k + len(idx)])
         k += len(idx)
     steps = np.asarray(so3_exp(jnp.asarray(np.stack(means), jnp.float32)), np.float64)
-    for (i, _), step in zip(rows, steps):
+    for (i, _), step in zip(rows, steps, strict=True):
         out[i] = R[i] @ step
     return out
 

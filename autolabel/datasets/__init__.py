@@ -12,8 +12,8 @@ Array layouts (``rotation`` (N, 3, 3), ``tip_2d`` (N, 2, 2) [rear, top], ...) ar
 Imports nothing of ``autolabel`` but its version, conventions and errors, so trainers can use
 it without JAX.
 
-Example
--------
+Examples
+--------
 >>> from autolabel.datasets import DatasetWriter, make_row, load
 >>> with DatasetWriter("out/DATASET.parquet", {"settings": {}, "rig": {}, "mesh": {}}) as w:
 ...     w.write_chunk("s01", 0, [make_row(session="s01", frame="000000", index=0,

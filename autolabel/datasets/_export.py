@@ -56,7 +56,7 @@ class _NpzStream:
             np.lib.format.write_array(f, array, allow_pickle=False)
 
     def begin(self, name: str, shape: tuple[int, ...], dtype: np.dtype):
-        """An open member for ``shape``/``dtype``; write C-ordered bytes in row order."""
+        """Open a member for ``shape``/``dtype``; write C-ordered bytes in row order."""
         f = self.zip.open(f"{name}.npy", "w", force_zip64=True)
         header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape}
         np.lib.format.write_array_header_2_0(f, header)
@@ -88,18 +88,13 @@ def export_npz(
 
     Parameters
     ----------
-    dataset:
-        Dataset directory or parquet file.
-    out_path:
-        The ``.npz`` file; written to a temporary name and renamed when complete.
-    image_size:
-        Resize every view to ``S × S`` (images by area averaging, masks nearest); ``tip_2d``
-        is mapped to the resized pixels and ``image_scale`` records the factors. ``None``
-        keeps the native size, which must then be the same for every row.
-    accepted_only:
-        Export only accepted rows.
-    compress:
-        Deflate the members (smaller, slower to load).
+    dataset : dataset directory or parquet file.
+    out_path : the ``.npz`` file; written to a temporary name and renamed when complete.
+    image_size : resize every view to ``S × S`` (images by area averaging, masks nearest);
+        ``tip_2d`` is mapped to the resized pixels and ``image_scale`` records the factors.
+        ``None`` keeps the native size, which must then be the same for every row.
+    accepted_only : export only accepted rows.
+    compress : deflate the members (smaller, slower to load).
 
     Returns
     -------
@@ -111,9 +106,9 @@ def export_npz(
         ``image_scale`` (N, 2, 2) [view, (sx, sy)], every other column under its own name
         (strings as fixed-width unicode), and ``metadata`` (0-d unicode, JSON).
 
-    Example
-    -------
-    >>> export_npz("out/DATASET.parquet", "train.npz", image_size=128)
+    Examples
+    --------
+    >>> _ = export_npz("out/DATASET.parquet", "train.npz", image_size=128)
     >>> data = np.load("train.npz", allow_pickle=False); data["images"].shape
     (N, 2, 128, 128, 3)
     """
@@ -201,20 +196,15 @@ def export_parquet(
 
     Parameters
     ----------
-    dataset:
-        Dataset directory or parquet file.
-    out_path:
-        The ``.parquet`` file (written to a temporary name, renamed when complete).
-    images:
-        ``"embed"``: add ``image_rear``, ``image_top``, ``mask_rear_image``,
+    dataset : dataset directory or parquet file.
+    out_path : the ``.parquet`` file (written to a temporary name, renamed when complete).
+    images : ``"embed"``: add ``image_rear``, ``image_top``, ``mask_rear_image``,
         ``mask_top_image``, each ``struct<bytes: binary, path: string>`` (Hugging Face
         datasets' ``Image`` layout) holding the PNG file's bytes; ``"path"``: the same
-        structs with null bytes and the absolute path; ``"none"``: the label columns only.
-        A row without a refined mask has a null mask struct.
-    accepted_only:
-        Export only accepted rows.
-    rows_per_group:
-        Rows per parquet row group; images are read one group at a time.
+        structs with null bytes and the absolute path; ``"none"``: the label columns only. A
+        row without a refined mask has a null mask struct.
+    accepted_only : export only accepted rows.
+    rows_per_group : rows per parquet row group; images are read one group at a time.
 
     Returns
     -------
@@ -256,7 +246,7 @@ def _with_image_columns(part: pa.Table, root: Path, sizes: ImageSizes, embed: bo
     session_paths = part.column("session_path").to_pylist()
     for view in VIEWS:
         views, masks = [], []
-        for frame, sp, rel in zip(frames, session_paths, part.column(f"mask_{view}").to_pylist()):
+        for frame, sp, rel in zip(frames, session_paths, part.column(f"mask_{view}").to_pylist(), strict=True):
             if not sp:
                 raise DatasetError(f"frame {frame!r}: empty session_path, cannot find its {view} image")
             path = view_image_path(sp, view, frame)

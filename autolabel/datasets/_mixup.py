@@ -29,7 +29,8 @@ is always of two hands, so a slot never holds two fingers::
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -54,18 +55,21 @@ def mixup(
 
     Parameters
     ----------
-    sample_a, sample_b:
-        The source and its complementary sample (e.g. chosen by :func:`mixup_pairs`).
-    rng:
-        Draws ``γ ~ U(gamma_range)``.
-    gamma_range:
-        Bounds of the weight of ``sample_a``; the paper uses ``(0.3, 0.7)``.
+    sample_a, sample_b : the source and its complementary sample (e.g. chosen by
+        :func:`mixup_pairs`).
+    rng : draws ``γ ~ U(gamma_range)``.
+    gamma_range : bounds of the weight of ``sample_a``; the paper uses ``(0.3, 0.7)``.
 
     Returns
     -------
     dict
-        The mixed sample. :class:`ValueError` if both samples show a finger of the same hand
-        (not complementary) or their images differ in shape.
+        The mixed sample.
+
+    Raises
+    ------
+    ValueError
+        Both samples show a finger of the same hand (not complementary), or their images
+        differ in shape.
     """
     image_a, image_b = np.asarray(sample_a["images"]), np.asarray(sample_b["images"])
     if image_a.shape != image_b.shape:
@@ -119,13 +123,10 @@ def mixup_pairs(
 
     Parameters
     ----------
-    labels:
-        ``label`` (N,) str (or ``class`` (N,) int), ``hand`` (N,) str, optionally
+    labels : ``label`` (N,) str (or ``class`` (N,) int), ``hand`` (N,) str, optionally
         ``accepted`` (N,) bool — e.g. the output of :func:`load`.
-    rng:
-        Draws the partners.
-    same_digit:
-        Allow a partner of the same digit (still of the other hand).
+    rng : draws the partners.
+    same_digit : allow a partner of the same digit (still of the other hand).
 
     Returns
     -------
@@ -133,8 +134,8 @@ def mixup_pairs(
         ``(N,)`` int64 partner row per source; ``-1`` where no complementary row exists
         (or the source is not accepted).
 
-    Example
-    -------
+    Examples
+    --------
     >>> labels = load("out/DATASET.parquet", accepted_only=True)
     >>> partner = mixup_pairs(labels, np.random.default_rng(0))
     """

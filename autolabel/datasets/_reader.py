@@ -23,8 +23,9 @@ from __future__ import annotations
 import json
 import os
 import struct
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -50,19 +51,19 @@ def _resolve(path: str | os.PathLike) -> Path:
 
 
 def part_files(path: str | os.PathLike) -> list[Path]:
-    """The parquet files that make up ``path``: its parts if a directory, else itself."""
+    """List the parquet files that make up ``path``: its parts if a directory, else itself."""
     path = _resolve(path)
     return sorted(path.glob(PART_GLOB)) if path.is_dir() else [path]
 
 
 def dataset_root(path: str | os.PathLike) -> Path:
-    """The folder that relative ``mask_rear``/``mask_top`` paths are resolved against."""
+    """Return the folder that relative ``mask_rear``/``mask_top`` paths are resolved against."""
     path = _resolve(path).absolute()
     return path if path.is_dir() else path.parent
 
 
 def raw_metadata(path: str | os.PathLike) -> dict[str, str]:
-    """The dataset-wide key-value metadata as stored (text values).
+    """Read the dataset-wide key-value metadata as stored (text values).
 
     A directory's comes from its manifest (the part files add only their chunk id and
     per-session entries); a file's from its footer.
@@ -81,15 +82,13 @@ def raw_metadata(path: str | os.PathLike) -> dict[str, str]:
 
 
 def metadata(path: str | os.PathLike, session: str | None = None) -> dict[str, Any]:
-    """Parsed metadata: ``{"rig": dict, "mesh": dict, "settings": dict, "version": str, ...}``.
+    """Read and parse the metadata: ``{"rig": dict, "mesh": dict, "settings": dict, "version": str, ...}``.
 
     Parameters
     ----------
-    path:
-        Dataset directory or parquet file.
-    session:
-        If given, the metadata of that session's first part file, which includes entries
-        the writer added per session (e.g. its own ``rig``).
+    path : dataset directory or parquet file.
+    session : if given, the metadata of that session's first part file, which includes
+        entries the writer added per session (e.g. its own ``rig``).
     """
     if session is None:
         return decode_metadata(raw_metadata(path))
@@ -110,16 +109,13 @@ def read_table(
     columns: list[str] | None = None,
     accepted_only: bool = False,
 ) -> pa.Table:
-    """The whole dataset as one table, sorted by ``(session, index, digit)``.
+    """Read the whole dataset as one table, sorted by ``(session, index, digit)``.
 
     Parameters
     ----------
-    path:
-        Dataset directory or parquet file.
-    columns:
-        Columns to read (all when ``None``).
-    accepted_only:
-        Keep only rows with ``accepted`` true.
+    path : dataset directory or parquet file.
+    columns : columns to read (all when ``None``).
+    accepted_only : keep only rows with ``accepted`` true.
 
     Returns
     -------
@@ -206,8 +202,8 @@ def label_to_class(labels: np.ndarray) -> np.ndarray:
 def load(path: str | os.PathLike, accepted_only: bool = False) -> dict[str, np.ndarray]:
     """All rows as numpy arrays (module layout), sorted by ``(session, index, digit)``.
 
-    Example
-    -------
+    Examples
+    --------
     >>> labels = load("out/DATASET.parquet")
     >>> labels["rotation"].shape, labels["frame"].dtype.kind
     ((N, 3, 3), 'U')
@@ -279,7 +275,7 @@ def read_mask(path: Path) -> np.ndarray:
 
 
 def mask_file(root: Path, rel: str) -> Path | None:
-    """The mask PNG a ``mask_rear``/``mask_top`` value points to, or ``None`` when empty."""
+    """Return the mask PNG a ``mask_rear``/``mask_top`` value points to, or ``None`` when empty."""
     return (root / rel) if rel else None
 
 
@@ -347,19 +343,15 @@ def iter_batches(
 
     Parameters
     ----------
-    path:
-        Dataset directory or parquet file.
-    batch_size:
-        Rows per batch (the last may be smaller unless ``drop_last``).
-    accepted_only:
-        Skip rejected rows (a trainer's default).
-    shuffle, seed:
-        Visit rows in a ``numpy.random.default_rng(seed)`` permutation instead of
-        ``(session, index)`` order.
-    with_images:
-        Add ``images`` (B, 2, H, W, 3) uint8, ``masks`` (B, 2, H, W) uint8 and ``has_mask``
-        (B, 2), read from ``session_path/views`` and the dataset's refined masks. Sizes are
-        checked (see :class:`ImageSizes`).
+    path : dataset directory or parquet file.
+    batch_size : rows per batch (the last may be smaller unless ``drop_last``).
+    accepted_only : skip rejected rows (a trainer's default).
+    shuffle, seed : visit rows in a ``numpy.random.default_rng(seed)`` permutation instead
+        of ``(session, index)`` order.
+    with_images : add ``images`` (B, 2, H, W, 3) uint8, ``masks`` (B, 2, H, W) uint8 and
+        ``has_mask`` (B, 2), read from ``session_path/views`` and the dataset's refined
+        masks. Sizes are checked (see :class:`ImageSizes`).
+    drop_last : skip the last batch when it is smaller than ``batch_size``.
 
     Yields
     ------

@@ -13,14 +13,16 @@ import hashlib
 import json
 import math
 import os
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from autolabel import __version__
 
-from ..conventions import DIGITS, HANDS, VIEWS
+from ..conventions import DIGITS, HANDS
+from ..conventions import VIEWS as VIEWS  # re-exported to _reader, _writer and _export
 from ..errors import DatasetError
 
 NO_FINGER = "no_finger"
@@ -113,36 +115,28 @@ def make_row(
 
     Parameters
     ----------
-    session, frame, index:
-        Session name, frame stem and its time order within the session.
-    hand, digit:
-        ``"left"``/``"right"`` and ``"thumb"``/``"index"`` (the session's finger).
-    label:
-        Class for a trainer, one of :data:`CLASS_NAMES`; defaults to ``digit``. A frame
+    session, frame, index : session name, frame stem and its time order within the session.
+    hand, digit : ``"left"``/``"right"`` and ``"thumb"``/``"index"`` (the session's finger).
+    label : class for a trainer, one of :data:`CLASS_NAMES`; defaults to ``digit``. A frame
         without a finger has ``label="no_finger"`` and NaN pose.
-    rotation:
-        ``(3, 3)`` or ``(9,)`` row-major, mesh frame → phone frame.
-    translation, tip:
-        ``(3,)`` mm in the phone frame: the label, after temporal smoothing
+    rotation : ``(3, 3)`` or ``(9,)`` row-major, mesh frame → phone frame.
+    translation, tip : ``(3,)`` mm in the phone frame: the label, after temporal smoothing
         (:mod:`autolabel.smooth`) where it was applied.
-    tip_fit:
-        ``(3,)`` mm: the frame's own fit before smoothing (defaults to ``tip``).
-    tip_2d_rear, tip_2d_top:
-        ``(2,)`` px; NaN when the tip was not found in that view.
-    accepted, reason:
-        ``reason`` must be empty exactly when ``accepted`` (a rejected row says why).
-    session_path:
-        Absolute folder of the session (exports read ``views/{rear,top}/<frame>.png`` there).
-    mask_rear, mask_top:
-        Refined mask PNG relative to the dataset root, or ``""``.
+    tip_fit : ``(3,)`` mm: the frame's own fit before smoothing (defaults to ``tip``).
+    tip_2d_rear, tip_2d_top : ``(2,)`` px; NaN when the tip was not found in that view.
+    accepted, reason : ``reason`` must be empty exactly when ``accepted`` (a rejected row
+        says why).
+    session_path : absolute folder of the session (exports read
+        ``views/{rear,top}/<frame>.png`` there).
+    mask_rear, mask_top : refined mask PNG relative to the dataset root, or ``""``.
 
     Returns
     -------
     dict
         Column name → value, every column of :data:`SCHEMA` present.
 
-    Example
-    -------
+    Examples
+    --------
     >>> row = make_row(session="s", frame="000000", index=0, hand="right", digit="index",
     ...                reason="no finger", label="no_finger")
     >>> row["tip"].tolist()
@@ -226,10 +220,8 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], metadata: Mapping[str, Any]
 
     Parameters
     ----------
-    rows:
-        Dicts with every column of :data:`SCHEMA` (e.g. from :func:`make_row`).
-    metadata:
-        Key-value metadata, see :func:`encode_metadata`; ``None`` for none.
+    rows : dicts with every column of :data:`SCHEMA` (e.g. from :func:`make_row`).
+    metadata : key-value metadata, see :func:`encode_metadata`; ``None`` for none.
 
     Returns
     -------
@@ -242,7 +234,6 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], metadata: Mapping[str, Any]
     for field in SCHEMA:
         name = field.name
         if name in VECTOR_SIZES:
-            k = VECTOR_SIZES[name]
             flat = np.stack([r[name] for r in clean]).reshape(-1) if n else np.zeros(0, np.float32)
             arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), type=field.type))
         elif field.type == pa.float32():
@@ -276,9 +267,8 @@ def encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
 
     Parameters
     ----------
-    metadata:
-        ``{"rig": dict, "mesh": dict, "settings": dict, ...}``; dict and list values are
-        stored as canonical JSON, strings as they are.
+    metadata : ``{"rig": dict, "mesh": dict, "settings": dict, ...}``; dict and list values
+        are stored as canonical JSON, strings as they are.
 
     Returns
     -------
@@ -314,7 +304,7 @@ def settings_fingerprint(settings: Any) -> str:
 
 
 def mesh_metadata(mesh) -> dict[str, Any]:
-    """The ``autolabel.mesh`` entry of a mesh (any object with the :class:`Mesh` attributes).
+    """Build the ``autolabel.mesh`` entry of a mesh (any object with the :class:`Mesh` attributes).
 
     Returns
     -------

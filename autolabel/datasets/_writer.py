@@ -16,8 +16,8 @@ temporary files start with a dot and do not end in ``.parquet`` (``polars`` glob
 ``*.parquet``).
 
 Every file is written to a temporary name in the same directory, flushed to disk
-(``durable``) and renamed with ``os.replace`` (atomic on POSIX), so a killed process (even ``kill -9``) leaves
-only whole files. The manifest is rewritten the same way after each chunk. Resuming
+(``durable``) and renamed with ``os.replace`` (atomic on POSIX), so a killed process (even
+``kill -9``) leaves only whole files. The manifest is rewritten the same way after each chunk. Resuming
 removes stale temporary files and parts missing from the manifest; a chunk is then either
 listed and complete, or absent and recomputed. Part names are a function of
 ``(session, chunk)`` alone, so recomputing a chunk replaces its file: nothing is duplicated.
@@ -32,8 +32,9 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -59,7 +60,7 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 
 
 def safe_name(name: str) -> str:
-    """A file-name-safe, collision-free form of a session or frame name.
+    """Return a file-name-safe, collision-free form of a session or frame name.
 
     Names made only of ``[A-Za-z0-9._-]`` (not starting with a dot) are kept; any other
     name is sanitised and suffixed with 8 hex digits of its SHA-1, so that ``"a b"`` and
@@ -97,7 +98,7 @@ def _atomic_write_table(table, path: Path, durable: bool = True) -> None:
 
 
 def read_manifest(root: Path) -> dict[str, Any]:
-    """The parsed ``_manifest.json`` of a dataset directory; :class:`DatasetError` if absent."""
+    """Read the parsed ``_manifest.json`` of a dataset directory; :class:`DatasetError` if absent."""
     path = Path(root) / MANIFEST
     if not path.is_file():
         raise DatasetError(f"{root}: not an autolabel dataset (no {MANIFEST})")
@@ -129,19 +130,16 @@ class DatasetWriter:
 
     Parameters
     ----------
-    root:
-        The dataset directory, e.g. ``out/DATASET.parquet``; created if absent.
-    metadata:
-        Dataset-wide key-value metadata, ``{"rig": dict, "mesh": dict, "settings": dict}``
-        (dicts become JSON; keys are stored as ``autolabel.<key>``; ``autolabel.version`` is
-        added). ``settings`` is fingerprinted: resuming requires the same fingerprint.
-    resume:
-        Continue an existing dataset instead of refusing to touch it.
-    durable:
-        Also ``fsync`` every file, so that finished chunks survive a power cut; a killed
-        process needs only the atomic renames. Masks are synced in one batch before the
-        chunk that refers to them is committed (about 1 ms per mask here, against 5 ms one
-        by one).
+    root : the dataset directory, e.g. ``out/DATASET.parquet``; created if absent.
+    metadata : dataset-wide key-value metadata, ``{"rig": dict, "mesh": dict, "settings":
+        dict}`` (dicts become JSON; keys are stored as ``autolabel.<key>``;
+        ``autolabel.version`` is added). ``settings`` is fingerprinted: resuming requires
+        the same fingerprint.
+    resume : continue an existing dataset instead of refusing to touch it.
+    durable : also ``fsync`` every file, so that finished chunks survive a power cut; a
+        killed process needs only the atomic renames. Masks are synced in one batch before
+        the chunk that refers to them is committed (about 1 ms per mask here, against 5 ms
+        one by one).
 
     Raises
     ------
@@ -149,8 +147,8 @@ class DatasetWriter:
         ``root`` exists and is not empty and ``resume`` is false; or on resume, it is not an
         autolabel dataset, or its settings or other metadata differ (the keys are named).
 
-    Example
-    -------
+    Examples
+    --------
     >>> with DatasetWriter("out/DATASET.parquet", {"settings": {"chunk": 64}}, resume=True) as w:
     ...     for i, rows in enumerate(chunks):
     ...         if not w.is_done("s01", i):
@@ -225,7 +223,7 @@ class DatasetWriter:
 
     # -- state ----------------------------------------------------------------------------
     def done_chunks(self) -> set[tuple[str, int]]:
-        """The finished ``(session, chunk)`` pairs."""
+        """Return the finished ``(session, chunk)`` pairs."""
         return set(self._chunks)
 
     def is_done(self, session: str, chunk: int) -> bool:
@@ -264,14 +262,11 @@ class DatasetWriter:
 
         Parameters
         ----------
-        session:
-            Session name; every row's ``session`` must equal it.
-        chunk_index:
-            Non-negative chunk number within the session.
-        rows:
-            Rows as from :func:`make_row` (may be empty: the chunk is still recorded).
-        metadata:
-            Per-file additions, e.g. ``{"rig": ...}`` of this session where sessions differ.
+        session : session name; every row's ``session`` must equal it.
+        chunk_index : non-negative chunk number within the session.
+        rows : rows as from :func:`make_row` (may be empty: the chunk is still recorded).
+        metadata : per-file additions, e.g. ``{"rig": ...}`` of this session where sessions
+            differ.
 
         Returns
         -------
@@ -328,8 +323,7 @@ class DatasetWriter:
 
         Parameters
         ----------
-        mask:
-            ``(H, W)`` bool or integer array; nonzero = finger.
+        mask : ``(H, W)`` bool or integer array; nonzero = finger.
 
         Returns
         -------
@@ -356,7 +350,7 @@ class DatasetWriter:
             self._write_manifest()
             self._closed = True
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -37,17 +37,18 @@ _MIN_RING = 5  # vertices of the smallest ring: 5 triangles around each pole
 class PhalanxShape:
     """Analytic shape of a distal phalanx (all lengths in mm).
 
-    Attributes:
-        length: DIP-joint end to tip along ``+x``.
-        half_width: half the ``z`` extent at the DIP end (the widest station).
-        dorsal: axis to nail surface (``+y``) at the DIP end.
-        palmar: axis to pad surface (``−y``) at the DIP end; larger than ``dorsal``.
-        tip_radius: length of the rounded end; the surface closes over the last
-            ``tip_radius`` mm as ``sqrt(1 − ((x − x0) / tip_radius)²)``.
-        taper: fractional narrowing of every radius from the DIP end to the tip.
-        pulp: fractional extra pad depth of the pulp, a bump centred at 60 % of the length.
-        nail_exponent: superellipse exponent of the nail half of the section (2 is an
-            ellipse, as the pad half is; larger is flatter).
+    Attributes
+    ----------
+    length : DIP-joint end to tip along ``+x``.
+    half_width : half the ``z`` extent at the DIP end (the widest station).
+    dorsal : axis to nail surface (``+y``) at the DIP end.
+    palmar : axis to pad surface (``−y``) at the DIP end; larger than ``dorsal``.
+    tip_radius : length of the rounded end; the surface closes over the last
+        ``tip_radius`` mm as ``sqrt(1 − ((x − x0) / tip_radius)²)``.
+    taper : fractional narrowing of every radius from the DIP end to the tip.
+    pulp : fractional extra pad depth of the pulp, a bump centred at 60 % of the length.
+    nail_exponent : superellipse exponent of the nail half of the section (2 is an
+        ellipse, as the pad half is; larger is flatter).
     """
 
     length: float
@@ -115,15 +116,17 @@ def _meridian(shape: PhalanxShape) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ring(curve, n: int, offset: float) -> np.ndarray:
-    """``n`` points at equal arclength around a closed section curve.
+    """Place ``n`` points at equal arclength around a closed section curve.
 
-    Parameters:
-        curve: ``phi -> (..., 3)`` points of the section.
-        n: number of points.
-        offset: where the first point sits, in steps (0.5 staggers neighbouring rings).
+    Parameters
+    ----------
+    curve : ``phi -> (..., 3)`` points of the section.
+    n : number of points.
+    offset : where the first point sits, in steps (0.5 staggers neighbouring rings).
 
-    Returns:
-        ``(n, 3)`` points in increasing ``phi`` (from ``+y`` toward ``+z``), within ``[0, 2π)``.
+    Returns
+    -------
+    ``(n, 3)`` points in increasing ``phi`` (from ``+y`` toward ``+z``), within ``[0, 2π)``.
     """
     dense_phi = np.linspace(0.0, 2.0 * np.pi, 721)
     dense = curve(dense_phi)
@@ -142,14 +145,16 @@ def _perimeter(curve) -> float:
 def _zip(a: np.ndarray, b: np.ndarray, verts: np.ndarray) -> list[tuple[int, int, int]]:
     """Triangulate the band between two rings by the shorter diagonal.
 
-    Parameters:
-        a: vertex ids of the ring nearer the DIP end, in increasing ``phi``.
-        b: vertex ids of the ring nearer the tip, in increasing ``phi``.
-        verts: ``(V, 3)`` positions.
+    Parameters
+    ----------
+    a : vertex ids of the ring nearer the DIP end, in increasing ``phi``.
+    b : vertex ids of the ring nearer the tip, in increasing ``phi``.
+    verts : ``(V, 3)`` positions.
 
-    Returns:
-        ``len(a) + len(b)`` triangles, counter-clockwise seen from outside: with ``s`` toward
-        the tip and ``phi`` from ``+y`` to ``+z``, ``∂phi × ∂s`` points outward.
+    Returns
+    -------
+    ``len(a) + len(b)`` triangles, counter-clockwise seen from outside: with ``s`` toward
+    the tip and ``phi`` from ``+y`` to ``+z``, ``∂phi × ∂s`` points outward.
     """
     na, nb = len(a), len(b)
     i = j = 0
@@ -172,8 +177,9 @@ def _zip(a: np.ndarray, b: np.ndarray, verts: np.ndarray) -> list[tuple[int, int
 def _mesh_shape(shape: PhalanxShape, edge_mm: float) -> tuple[np.ndarray, np.ndarray, int]:
     """Mesh the analytic surface with edges of about ``edge_mm``.
 
-    Returns:
-        ``(vertices (V, 3) mm, faces (F, 3), apex index)``.
+    Returns
+    -------
+    (vertices, faces, apex) : ``(V, 3)`` mm, ``(F, 3)``, and the apex's vertex index.
     """
     step = edge_mm * math.sqrt(3.0) / 2.0  # row height of equilateral triangles
     xs, s = _meridian(shape)
@@ -207,16 +213,16 @@ def _mesh_shape(shape: PhalanxShape, edge_mm: float) -> tuple[np.ndarray, np.nda
     faces = []
     first = rings[1]
     faces += [(0, first[(j + 1) % len(first)], first[j]) for j in range(len(first))]
-    for a, b in zip(rings[1:-1], rings[2:]):
+    for a, b in zip(rings[1:-1], rings[2:], strict=True):
         faces += _zip(a, b, verts)
     last = rings[-1]
     faces += [(last[i], last[(i + 1) % len(last)], apex) for i in range(len(last))]
     return verts, np.asarray(faces), apex
 
 
-@lru_cache(maxsize=None)
+@cache
 def _unit_mesh(digit: str, target_faces: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """The scale-1 mesh of a digit, its edge length solved for about ``target_faces``."""
+    """Build the scale-1 mesh of a digit, its edge length solved for about ``target_faces``."""
     shape = SHAPES[digit]
     edge = 2.5
     for _ in range(2):  # face count ∝ 1 / edge²: two corrections land within a few faces
@@ -229,24 +235,29 @@ def _unit_mesh(digit: str, target_faces: int) -> tuple[np.ndarray, np.ndarray, i
 
 
 def builtin(digit: str, scale: float = 1.0, *, target_faces: int = DEFAULT_FACES) -> Mesh:
-    """The built-in distal-phalanx mesh of ``digit``.
+    """Build the built-in distal-phalanx mesh of ``digit``.
 
-    Parameters:
-        digit: ``"thumb"`` (23.5 mm long, 18.8 mm wide, 13.9 mm thick at 260 faces) or
-            ``"index"`` (19.5 mm, 15.8 mm, 11.6 mm).
-        scale: uniform size factor about the frame origin (the DIP-joint end centre).
-        target_faces: approximate face count (within a few faces). Fewer, larger faces
-            crowd the rasterizer's tiles less when the finger covers few pixels.
+    Parameters
+    ----------
+    digit : ``"thumb"`` (23.5 mm long, 18.8 mm wide, 13.9 mm thick at 260 faces) or
+        ``"index"`` (19.5 mm, 15.8 mm, 11.6 mm).
+    scale : uniform size factor about the frame origin (the DIP-joint end centre).
+    target_faces : approximate face count (within a few faces). Fewer, larger faces
+        crowd the rasterizer's tiles less when the finger covers few pixels.
 
-    Returns:
-        A closed, outward-wound :class:`Mesh` of about ``target_faces`` faces in the built-in frame
-        (origin at the DIP-joint end centre, ``+x`` toward the tip, ``+y`` toward the nail);
-        ``tip_index`` is the apex ``(length_mm, 0, 0)``, the vertex farthest along ``+x``.
+    Returns
+    -------
+    Mesh
+        Closed and outward-wound, of about ``target_faces`` faces in the built-in frame
+        (origin at the DIP-joint end centre, ``+x`` toward the tip, ``+y`` toward the
+        nail); ``tip_index`` is the apex ``(length_mm, 0, 0)``, the vertex farthest along
+        ``+x``.
 
-    Example:
-        >>> m = builtin("index")
-        >>> m.tip.tolist(), m.length_mm
-        ([19.5, 0.0, 0.0], 19.5)
+    Examples
+    --------
+    >>> m = builtin("index")
+    >>> m.tip.tolist(), m.length_mm
+    ([19.5, 0.0, 0.0], 19.5)
     """
     if digit not in SHAPES:
         raise ValueError(f"digit must be one of {DIGITS}, got {digit!r}")

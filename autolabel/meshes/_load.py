@@ -17,13 +17,15 @@ from ._mesh import Mesh
 
 
 def boundary_edge_counts(faces: np.ndarray) -> tuple[int, int]:
-    """Edges used by one face (holes) and by more than two faces (non-manifold).
+    """Count the edges used by one face (holes) and by more than two faces (non-manifold).
 
-    Parameters:
-        faces: ``(F, 3)`` vertex indices.
+    Parameters
+    ----------
+    faces : ``(F, 3)`` vertex indices.
 
-    Returns:
-        ``(boundary, non_manifold)`` edge counts; both are 0 for a closed 2-manifold.
+    Returns
+    -------
+    (boundary, non_manifold) : edge counts; both are 0 for a closed 2-manifold.
     """
     edges = np.sort(np.asarray(faces)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, uses = np.unique(edges, axis=0, return_counts=True)
@@ -31,19 +33,21 @@ def boundary_edge_counts(faces: np.ndarray) -> tuple[int, int]:
 
 
 def principal_tip(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, float]:
-    """The tip vertex and the length of a closed mesh by its long principal axis.
+    """Find the tip vertex and the length of a closed mesh by its long principal axis.
 
     The axis is the principal axis of inertia of the solid with the smallest moment (its
     long axis), through the solid's centre of mass. The tip is the vertex farthest from the
     centre of mass along that axis, either way: a phalanx is fuller at the joint end, so
     its centre of mass sits nearer the joint and the tip end reaches farther.
 
-    Parameters:
-        vertices: ``(V, 3)`` positions (mm).
-        faces: ``(F, 3)`` outward-wound faces of a closed mesh.
+    Parameters
+    ----------
+    vertices : ``(V, 3)`` positions (mm).
+    faces : ``(F, 3)`` outward-wound faces of a closed mesh.
 
-    Returns:
-        ``(tip_index, length_mm)``, the length being the extent along the axis.
+    Returns
+    -------
+    (tip_index, length_mm) : the length being the extent along the axis.
     """
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     moments, axes = trimesh.inertia.principal_axis(mesh.moment_inertia)
@@ -54,7 +58,7 @@ def principal_tip(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, float]:
 
 
 def _read(path: Path) -> trimesh.Trimesh:
-    """Every triangle in the file as one mesh, vertices in file order (``process=False``)."""
+    """Read every triangle in the file as one mesh, vertices in file order (``process=False``)."""
     try:
         # force="mesh" concatenates a scene's geometry with its transforms applied (GLB).
         loaded = trimesh.load(str(path), force="mesh", process=False)
@@ -82,32 +86,38 @@ def load_mesh(
     length_mm: float | None = None,
     name: str | None = None,
 ) -> Mesh:
-    """A closed phalanx mesh from a file, in the file's own coordinates (taken as mm).
+    """Load a closed phalanx mesh from a file, in the file's own coordinates (taken as mm).
 
-    Parameters:
-        path: any mesh file trimesh reads; a scene (GLB, glTF) is concatenated into one mesh.
-        tip_index: index of the tip vertex in the file's vertex list as read with
-            ``trimesh.load(path, process=False)``. Required; pass ``None`` explicitly to
-            pick it by :func:`principal_tip` (the vertex farthest along the long principal
-            axis from the centre of mass), e.g. for a triangle-soup STL.
-        length_mm: phalanx length; default the extent along that long principal axis.
-        name: label of the mesh; default the file's stem.
+    Parameters
+    ----------
+    path : any mesh file trimesh reads; a scene (GLB, glTF) is concatenated into one mesh.
+    tip_index : index of the tip vertex in the file's vertex list as read with
+        ``trimesh.load(path, process=False)``. Required; pass ``None`` explicitly to
+        pick it by :func:`principal_tip` (the vertex farthest along the long principal
+        axis from the centre of mass), e.g. for a triangle-soup STL.
+    length_mm : phalanx length; default the extent along that long principal axis.
+    name : label of the mesh; default the file's stem.
 
-    Returns:
-        A :class:`Mesh` with outward, consistent winding. Duplicate vertices are merged (STL
-        stores every triangle apart), so vertex indices may differ from the file's;
-        ``tip_index`` follows the tip vertex through the merge.
+    Returns
+    -------
+    Mesh
+        With outward, consistent winding. Duplicate vertices are merged (STL stores every
+        triangle apart), so vertex indices may differ from the file's; ``tip_index``
+        follows the tip vertex through the merge.
 
-    Raises:
-        MeshError: the file is missing or unreadable, holds no triangles, is not closed
-            (the message counts boundary edges), cannot be wound consistently, or
-            ``tip_index`` is out of range.
+    Raises
+    ------
+    MeshError
+        The file is missing or unreadable, holds no triangles, is not closed (the message
+        counts boundary edges), cannot be wound consistently, or ``tip_index`` is out of
+        range.
 
-    Example:
-        >>> import trimesh
-        >>> _ = trimesh.creation.box((30.0, 10.0, 8.0)).export("/tmp/block.ply")
-        >>> load_mesh("/tmp/block.ply", tip_index=None).length_mm
-        30.0
+    Examples
+    --------
+    >>> import trimesh
+    >>> _ = trimesh.creation.box((30.0, 10.0, 8.0)).export("/tmp/block.ply")
+    >>> load_mesh("/tmp/block.ply", tip_index=None).length_mm
+    30.0
     """
     path = Path(path)
     if not path.is_file():

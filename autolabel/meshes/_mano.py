@@ -97,7 +97,7 @@ class _Unpickler(pickle.Unpickler):
 
 
 def _as_array(value, key: str, path: Path) -> np.ndarray:
-    """The ndarray behind a pickled value: an ndarray, or a chumpy ``Ch`` holding ``x``."""
+    """Return the ndarray behind a pickled value: an ndarray, or a chumpy ``Ch`` holding ``x``."""
     if isinstance(value, _StandIn):
         state = value.state[0] if isinstance(value.state, tuple) else value.state
         if isinstance(state, dict) and "x" in state:
@@ -111,17 +111,21 @@ def _as_array(value, key: str, path: Path) -> np.ndarray:
 
 
 def read_mano_pickle(pkl_path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The arrays of a MANO model pickle, read without chumpy and without running its code.
+    """Read the arrays of a MANO model pickle, without chumpy and without running its code.
 
-    Parameters:
-        pkl_path: ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` (or any pickle of the same layout).
+    Parameters
+    ----------
+    pkl_path : ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` (or any pickle of the same layout).
 
-    Returns:
-        ``{"v_template": (V, 3) float64 metres, "f": (F, 3) int64, "weights": (V, J)
-        float64}``, plus ``"kintree_table"`` (2, J) int64 where the file has it.
+    Returns
+    -------
+    ``{"v_template": (V, 3) float64 metres, "f": (F, 3) int64, "weights": (V, J) float64}``,
+    plus ``"kintree_table"`` (2, J) int64 where the file has it.
 
-    Raises:
-        MeshError: the file is missing, not a pickle of a dict, or lacks a key.
+    Raises
+    ------
+    MeshError
+        The file is missing, not a pickle of a dict, or lacks a key.
     """
     path = Path(pkl_path)
     if not path.is_file():
@@ -164,7 +168,7 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def _segment(faces: np.ndarray, dominant: np.ndarray, tip: int, n_verts: int) -> np.ndarray:
-    """Faces ``(F', 3)`` of the digit's distal phalanx (rule 1 of the module docstring)."""
+    """Select the faces ``(F', 3)`` of the digit's distal phalanx (rule 1 of the module docstring)."""
     keep: np.ndarray = np.asarray(dominant[faces].all(axis=1))
     while True:
         idx = np.nonzero(keep)[0]
@@ -183,8 +187,8 @@ def _segment(faces: np.ndarray, dominant: np.ndarray, tip: int, n_verts: int) ->
 
 
 def _loops(boundary: np.ndarray) -> list[np.ndarray]:
-    """Boundary loops (vertex ids in edge order) from directed edges with one successor each."""
-    successor = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
+    """Trace the boundary loops (vertex ids in edge order) of directed edges with one successor each."""
+    successor = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist(), strict=True))
     loops, seen = [], set()
     for start in successor:
         if start in seen:
@@ -206,8 +210,10 @@ def _cap(
     A boundary edge ``a → b`` runs one way in its face; the cap face ``(b, a, centroid)``
     runs it the other way, as a consistent winding requires.
 
-    Returns:
-        ``(vertices (V + L, 3), faces (F + E, 3), loops)`` with ``L`` loops of ``E`` edges.
+    Returns
+    -------
+    (vertices, faces, loops) : ``(V + L, 3)`` and ``(F + E, 3)``, with ``L`` loops of ``E``
+        edges.
     """
     loops = _loops(_boundary_edges(faces))
     new_verts, new_faces = [vertices], [faces]
@@ -221,18 +227,20 @@ def _cap(
 def nail_direction_by_flatness(
     vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray
 ) -> np.ndarray:
-    """The unit ``u ⊥ axis`` that the flattest broad patch of the surface faces.
+    """Find the unit ``u ⊥ axis`` that the flattest broad patch of the surface faces.
 
     ``u`` maximises ``Σ_f area_f · max(0, n_f · u)^8`` over the directions ``⊥ axis``
     (rule 3 of the module docstring): the best of 720, then polished to the maximum.
 
-    Parameters:
-        vertices: ``(V, 3)`` positions.
-        faces: ``(F, 3)`` outward-wound faces of the phalanx skin (caps excluded).
-        axis: ``(3,)`` unit phalanx axis.
+    Parameters
+    ----------
+    vertices : ``(V, 3)`` positions.
+    faces : ``(F, 3)`` outward-wound faces of the phalanx skin (caps excluded).
+    axis : ``(3,)`` unit phalanx axis.
 
-    Returns:
-        ``(3,)`` unit vector.
+    Returns
+    -------
+    ``(3,)`` unit vector.
     """
     tri = vertices[faces]
     area_normal = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -258,18 +266,25 @@ def phalanx_frame(
     vertices: np.ndarray, skin_faces: np.ndarray, origin: np.ndarray, tip: np.ndarray,
     nail_direction: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Rotation ``(3, 3)`` whose rows are the built-in frame's ``x, y, z`` axes.
+    """Compute the rotation ``(3, 3)`` whose rows are the built-in frame's ``x, y, z`` axes.
 
-    Parameters:
-        vertices: ``(V, 3)`` positions.
-        skin_faces: ``(F, 3)`` outward faces of the phalanx skin (no caps), for the nail rule.
-        origin: ``(3,)`` DIP cut centre.
-        tip: ``(3,)`` tip vertex position.
-        nail_direction: ``(3,)`` direction toward the nail in the same coordinates; default
-            :func:`nail_direction_by_flatness`.
+    Parameters
+    ----------
+    vertices : ``(V, 3)`` positions.
+    skin_faces : ``(F, 3)`` outward faces of the phalanx skin (no caps), for the nail rule.
+    origin : ``(3,)`` DIP cut centre.
+    tip : ``(3,)`` tip vertex position.
+    nail_direction : ``(3,)`` direction toward the nail in the same coordinates; default
+        :func:`nail_direction_by_flatness`.
 
-    Returns:
-        ``R`` with ``R @ (p − origin)`` the point in the phalanx frame; ``det R = +1``.
+    Returns
+    -------
+    R : ``(3, 3)`` with ``R @ (p − origin)`` the point in the phalanx frame; ``det R = +1``.
+
+    Raises
+    ------
+    MeshError
+        ``nail_direction`` is parallel to the phalanx axis.
     """
     x = tip - origin
     x = x / np.linalg.norm(x)
@@ -291,24 +306,31 @@ def load_mano(
     *,
     nail_direction: np.ndarray | None = None,
 ) -> Mesh:
-    """The distal phalanx of ``digit`` cut from a MANO model, closed, in the built-in frame.
+    """Cut the distal phalanx of ``digit`` from a MANO model, closed, in the built-in frame.
 
-    Parameters:
-        pkl_path: the user's ``MANO_RIGHT.pkl`` or ``MANO_LEFT.pkl``; chumpy is not needed.
-        digit: ``"thumb"`` (joint 15) or ``"index"`` (joint 3).
-        tip_vertex: template vertex of the fingertip; default :data:`MANO_TIPS` (thumb 744,
-            index 320).
-        nail_direction: ``(3,)`` direction toward the nail in template coordinates, to
-            override the flatness rule (module docstring, rule 3).
+    Parameters
+    ----------
+    pkl_path : the user's ``MANO_RIGHT.pkl`` or ``MANO_LEFT.pkl``; chumpy is not needed.
+    digit : ``"thumb"`` (joint 15) or ``"index"`` (joint 3).
+    tip_vertex : template vertex of the fingertip; default :data:`MANO_TIPS` (thumb 744,
+        index 320).
+    nail_direction : ``(3,)`` direction toward the nail in template coordinates, to
+        override the flatness rule (module docstring, rule 3).
 
-    Returns:
-        A closed, outward-wound :class:`Mesh` in mm: origin at the DIP cut centre, ``+x``
-        toward the tip, ``+y`` toward the nail; ``length_mm`` is the cut-centre-to-tip
-        distance and ``tip_index`` the tip vertex in the new numbering.
+    Returns
+    -------
+    Mesh
+        Closed and outward-wound, in mm: origin at the DIP cut centre, ``+x`` toward the
+        tip, ``+y`` toward the nail; ``length_mm`` is the cut-centre-to-tip distance and
+        ``tip_index`` the tip vertex in the new numbering.
 
-    Raises:
-        MeshError: unreadable file, unknown layout, a tip vertex outside the digit's
-            phalanx, or a cut that cannot be closed.
+    Raises
+    ------
+    ValueError
+        ``digit`` is neither ``"thumb"`` nor ``"index"``.
+    MeshError
+        Unreadable file, unknown layout, a tip vertex outside the digit's phalanx, or a cut
+        that cannot be closed.
     """
     if digit not in MANO_JOINTS:
         raise ValueError(f"digit must be one of {tuple(MANO_JOINTS)}, got {digit!r}")

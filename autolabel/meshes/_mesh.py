@@ -40,7 +40,7 @@ class Mesh:
         return self.vertices[self.tip_index]
 
     def scaled(self, factor: float) -> Mesh:
-        """The mesh uniformly scaled about its frame origin."""
+        """Return the mesh uniformly scaled about its frame origin."""
         return Mesh(
             (self.vertices * np.float32(factor)).astype(np.float32), self.faces, self.tip_index,
             float(self.length_mm * factor), self.name,
@@ -59,11 +59,11 @@ class MeshArrays(eqx.Module):
 
     vertices: Float[Array, "V 3"]
     faces: Int[Array, "F 3"]
-    tip: Float[Array, "3"]
+    tip: Float[Array, " 3"]
 
     @staticmethod
     def from_mesh(mesh: Mesh) -> MeshArrays:
-        """The arrays of ``mesh``."""
+        """Copy ``mesh`` to device arrays."""
         return MeshArrays(
             jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(mesh.faces, jnp.int32),
             jnp.asarray(mesh.tip, jnp.float32),

@@ -27,9 +27,9 @@ class Camera(eqx.Module):
     """
 
     K: Float[Array, "3 3"]
-    dist: Float[Array, "5"]
+    dist: Float[Array, " 5"]
     R: Float[Array, "3 3"]
-    t: Float[Array, "3"]
+    t: Float[Array, " 3"]
     image_size: tuple[int, int] = eqx.field(static=True)
 
     def __init__(self, K, dist, R, t, image_size):
@@ -43,18 +43,18 @@ class Camera(eqx.Module):
         self.image_size = (int(image_size[0]), int(image_size[1]))
 
     @property
-    def center_mm(self) -> Float[Array, "3"]:
+    def center_mm(self) -> Float[Array, " 3"]:
         """The optical centre in world coordinates, ``-R^T t``."""
         return -jnp.einsum("...ji,...j->...i", self.R, self.t)
 
 
 def world_to_camera(camera: Camera, points: Float[Array, "*n 3"]) -> Float[Array, "*n 3"]:
-    """World (phone-frame) points to the camera frame: ``R @ X + t``."""
+    """Map world (phone-frame) points to the camera frame: ``R @ X + t``."""
     return points @ camera.R.T + camera.t
 
 
-def distort(dist: Float[Array, "5"], xy: Float[Array, "*n 2"]) -> Float[Array, "*n 2"]:
-    """OpenCV's radial-tangential distortion of normalised image coordinates."""
+def distort(dist: Float[Array, " 5"], xy: Float[Array, "*n 2"]) -> Float[Array, "*n 2"]:
+    """Apply OpenCV's radial-tangential distortion to normalised image coordinates."""
     k1, k2, p1, p2, k3 = (dist[i] for i in range(5))
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y

@@ -24,7 +24,7 @@ _SMALL = 1e-6  # squared angle below which the Taylor series is used
 
 
 def hat(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
-    """The skew matrix ``[w]×`` such that ``[w]× v = w × v``."""
+    """Return the skew matrix ``[w]×`` such that ``[w]× v = w × v``."""
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack(
@@ -46,7 +46,7 @@ def so3_exp(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
 
 
 def matrix_to_quaternion(R: Float[Array, "*b 3 3"]) -> Float[Array, "*b 4"]:
-    """Unit quaternions ``(w, x, y, z)`` with ``w >= 0``, by Shepperd's branch choice."""
+    """Convert rotation matrices to unit quaternions ``(w, x, y, z)`` with ``w >= 0``, by Shepperd's branch choice."""
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
     r21, r12, r02, r20, r10, r01 = R[..., 2, 1], R[..., 1, 2], R[..., 0, 2], R[..., 2, 0], R[..., 1, 0], R[..., 0, 1]
@@ -98,17 +98,17 @@ class Pose(eqx.Module):
 
     @staticmethod
     def identity() -> Pose:
-        """The identity pose (float32)."""
+        """Return the identity pose (float32)."""
         return Pose(jnp.zeros(3, jnp.float32), jnp.zeros(3, jnp.float32))
 
     @staticmethod
     def from_matrix(R: Float[Array, "*b 3 3"], t: Float[Array, "*b 3"]) -> Pose:
-        """The pose of rotation matrices ``R`` and translations ``t`` (mm)."""
+        """Build the pose of rotation matrices ``R`` and translations ``t`` (mm)."""
         return Pose(so3_log(jnp.asarray(R)), jnp.asarray(t))
 
     @staticmethod
     def exp(tangent: Float[Array, "*b 6"]) -> Pose:
-        """The pose of tangent coordinates ``(ω, t)``: rotation ``so3_exp(ω)``, translation ``t``."""
+        """Build the pose of tangent coordinates ``(ω, t)``: rotation ``so3_exp(ω)``, translation ``t``."""
         return Pose(tangent[..., :3], tangent[..., 3:])
 
     def log(self) -> Float[Array, "*b 6"]:
@@ -134,19 +134,20 @@ class Pose(eqx.Module):
     def compose(self, other: Pose) -> Pose:
         """``self ∘ other``: first ``other``, then ``self`` (also written ``self @ other``)."""
         R = self.rotation
-        return Pose(so3_log(R @ other.rotation), jnp.einsum("...ij,...j->...i", R, other.translation) + self.translation)
+        t = jnp.einsum("...ij,...j->...i", R, other.translation) + self.translation
+        return Pose(so3_log(R @ other.rotation), t)
 
     def __matmul__(self, other: Pose) -> Pose:
         """:meth:`compose`."""
         return self.compose(other)
 
     def inverse(self) -> Pose:
-        """The inverse transform, phone frame → mesh frame."""
+        """Return the inverse transform, phone frame → mesh frame."""
         Rt = jnp.swapaxes(self.rotation, -1, -2)
         return Pose(-self.rotvec, -jnp.einsum("...ij,...j->...i", Rt, self.translation))
 
-    def retract(self, delta: Float[Array, "6"], pivot: Float[Array, "3"] | None = None) -> Pose:
-        """The pose moved by a tangent ``delta = (dω, dt)``.
+    def retract(self, delta: Float[Array, " 6"], pivot: Float[Array, " 3"] | None = None) -> Pose:
+        """Return the pose moved by a tangent ``delta = (dω, dt)``.
 
         The rotation increment acts in the mesh frame about ``pivot`` (a mesh-frame point,
         default the origin), so that rotating leaves the pivot in place and translation and

@@ -47,18 +47,19 @@ _EPS = 1e-12  # guards |e|² of a zero-length edge
 class SilhouetteSettings:
     """How a soft silhouette is rendered.
 
-    Attributes:
-        sigma: SoftRas sharpness σ in px². 1.0 blurs the edge over about ±2 px (PyTorch3D's
-            default 1e-4 in NDC is 1.6 px² at 256 px).
-        window: side ``S`` of the rendered window in px; must be a multiple of ``tile``.
-        tile: side of the culling tiles in px.
-        faces_per_tile: faces each tile evaluates (static, for fixed shapes under jit).
-            With the defaults and the built-in 260-face phalanges at ≥ 2 px/mm, σ = 1, the
-            fast path differs from the dense reference by at most 2e-4 (measured end-on
-            at 2 px/mm, the most crowded case; < 1e-6 from 2.5 px/mm, or with 64 faces).
-        cull_tail: a face is skipped for a tile when its contribution there is below
-            ``exp(−cull_tail)``; the margin is ``sqrt(cull_tail · σ)`` px.
-        z_near_mm: faces with a vertex nearer the camera plane than this are dropped.
+    Attributes
+    ----------
+    sigma : SoftRas sharpness σ in px². 1.0 blurs the edge over about ±2 px (PyTorch3D's
+        default 1e-4 in NDC is 1.6 px² at 256 px).
+    window : side ``S`` of the rendered window in px; must be a multiple of ``tile``.
+    tile : side of the culling tiles in px.
+    faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit).
+        With the defaults and the built-in 260-face phalanges at ≥ 2 px/mm, σ = 1, the
+        fast path differs from the dense reference by at most 2e-4 (measured end-on
+        at 2 px/mm, the most crowded case; < 1e-6 from 2.5 px/mm, or with 64 faces).
+    cull_tail : a face is skipped for a tile when its contribution there is below
+        ``exp(−cull_tail)``; the margin is ``sqrt(cull_tail · σ)`` px.
+    z_near_mm : faces with a vertex nearer the camera plane than this are dropped.
     """
 
     sigma: float = 1.0
@@ -76,6 +77,7 @@ class SilhouetteSettings:
 
     @property
     def cull_margin(self) -> float:
+        """Distance (px) beyond which a face changes ``A`` by less than ``exp(−cull_tail)``."""
         return math.sqrt(self.cull_tail * self.sigma)
 
 
@@ -147,12 +149,12 @@ def _face_vertices(verts_uv, faces, depth, origin, z_near):
 def soft_silhouette_reference(
     verts_uv: Float[Array, "V 2"],
     faces: Int[Array, "F 3"],
-    origin: Float[Array, "2"],
+    origin: Float[Array, " 2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
-    depth: Float[Array, "V"] | None = None,
+    depth: Float[Array, " V"] | None = None,
     scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
-    """Dense SoftRas silhouette: every pixel against every face, literally ``1 − Π(1 − D)``.
+    """Render the dense SoftRas silhouette: every pixel against every face, literally ``1 − Π(1 − D)``.
 
     The plain formula, in view pixels, for checking the fast path; memory ``S² × F``.
     """
@@ -197,12 +199,12 @@ def _tile_selection(tri, valid, settings: SilhouetteSettings):
 def tile_overflow(
     verts_uv: Float[Array, "V 2"],
     faces: Int[Array, "F 3"],
-    origin: Float[Array, "2"],
+    origin: Float[Array, " 2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
-    depth: Float[Array, "V"] | None = None,
+    depth: Float[Array, " V"] | None = None,
     scale: Float[Array, ""] | float = 1.0,
 ) -> Int[Array, ""]:
-    """Faces the most crowded unsaturated tile drops (0: the fast path is exact to ~1e-8).
+    """Count the faces the most crowded unsaturated tile drops (0: the fast path is exact to ~1e-8).
 
     A tile is saturated when one face contains all its pixels by more than the margin.
     """
@@ -226,7 +228,7 @@ def _tile_pixels(settings: SilhouetteSettings, dtype):
 
 @partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _tiled_coverage(sel, near, inv_sigma, settings: SilhouetteSettings):
-    """``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
+    """Compute ``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
     pu, pv = _tile_pixels(settings, sel.dtype)
     sd2 = _signed_d2(pu, pv, sel[:, None])
     terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 * inv_sigma), 0.0)
@@ -256,27 +258,29 @@ def _tiled_coverage_jvp(settings, primals, tangents):
 def soft_silhouette(
     verts_uv: Float[Array, "V 2"],
     faces: Int[Array, "F 3"],
-    origin: Float[Array, "2"],
+    origin: Float[Array, " 2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
-    depth: Float[Array, "V"] | None = None,
+    depth: Float[Array, " V"] | None = None,
     scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
-    """Soft silhouette of projected triangles in the window at ``origin`` (fast, tiled).
+    """Render the soft silhouette of projected triangles in the window at ``origin`` (fast, tiled).
 
-    Args:
-        verts_uv: projected vertices in view pixels.
-        faces: vertex indices per triangle (either winding).
-        origin: view-pixel position ``(u0, v0)`` of window pixel ``[0, 0]``.
-        settings: σ, window and culling (:class:`SilhouetteSettings`).
-        depth: optional camera depth per vertex (mm); faces touching ``z < z_near_mm`` are
-            dropped.
-        scale: window pixel pitch in view pixels (``>= 1``): window pixel ``[i, j]`` samples
-            view pixel ``origin + scale · (j, i)``, so a large silhouette fits the same
-            window. σ stays in view px².
+    Parameters
+    ----------
+    verts_uv : ``(V, 2)`` projected vertices in view pixels.
+    faces : ``(F, 3)`` vertex indices per triangle (either winding).
+    origin : ``(2,)`` view-pixel position ``(u0, v0)`` of window pixel ``[0, 0]``.
+    settings : σ, window and culling (:class:`SilhouetteSettings`).
+    depth : optional ``(V,)`` camera depth per vertex (mm); faces touching
+        ``z < z_near_mm`` are dropped.
+    scale : window pixel pitch in view pixels (``>= 1``): window pixel ``[i, j]`` samples
+        view pixel ``origin + scale · (j, i)``, so a large silhouette fits the same
+        window. σ stays in view px².
 
-    Returns:
-        ``A`` of shape ``(S, S)`` in ``[0, 1]``. Differentiable in ``verts_uv``, ``origin``
-        and ``scale``; jit- and vmap-friendly (all shapes static).
+    Returns
+    -------
+    A : ``(S, S)`` in ``[0, 1]``. Differentiable in ``verts_uv``, ``origin`` and
+        ``scale``; jit- and vmap-friendly (all shapes static).
     """
     t, n = settings.tile, settings.window // settings.tile
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
@@ -292,7 +296,7 @@ def render_silhouette(
     camera: Camera,
     vertices: Float[Array, "V 3"],
     faces: Int[Array, "F 3"],
-    origin: Float[Array, "2"],
+    origin: Float[Array, " 2"],
     settings: SilhouetteSettings = SilhouetteSettings(),
     scale: Float[Array, ""] | float = 1.0,
 ) -> Float[Array, "S S"]:
@@ -302,7 +306,7 @@ def render_silhouette(
 
 
 def window_origin(
-    center_uv: Float[Array, "2"], settings: SilhouetteSettings, scale: float = 1.0
-) -> Float[Array, "2"]:
-    """Integer window origin that centres the window on ``center_uv`` (view pixels)."""
+    center_uv: Float[Array, " 2"], settings: SilhouetteSettings, scale: float = 1.0
+) -> Float[Array, " 2"]:
+    """Return the integer window origin that centres the window on ``center_uv`` (view pixels)."""
     return jnp.round(center_uv - scale * (settings.window - 1) / 2.0)
