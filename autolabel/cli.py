@@ -27,7 +27,7 @@ def _label_settings(args):
     import dataclasses
 
     from .errors import SettingsError
-    from .fit import FitSettings, SolverSettings
+    from .fit import SolverSettings
     from .label import LabelSettings, RunSettings
 
     defaults = LabelSettings()
@@ -41,6 +41,7 @@ def _label_settings(args):
 
 
 def cmd_label(args) -> int:
+    """Run ``autolabel label``: label sessions into a dataset."""
     from .errors import SettingsError
     from .label import label_sessions
     from .meshes import load_mesh
@@ -61,6 +62,7 @@ def cmd_label(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """Run ``autolabel demo``: label the built-in synthetic session and print its accuracy."""
     from .demo import run_demo
 
     rep = run_demo(args.out, n_frames=args.frames, noise=not args.clean, progress=not args.quiet)
@@ -69,6 +71,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    """Run ``autolabel synth``: write a synthetic session with ground truth."""
     from . import synth
 
     noise = synth.MaskNoise() if args.noise else None
@@ -79,16 +82,19 @@ def cmd_synth(args) -> int:
 
 
 def cmd_preprocess(args) -> int:
+    """Run ``autolabel preprocess``: cut the views out of a session's raw frames."""
     from .preprocess import preprocess_session
 
     rep = preprocess_session(args.session, args.rig)
-    print(f"{args.session}: {len(rep.written)} frames written, {rep.skipped} already there, {len(rep.failures)} unreadable")
+    print(f"{args.session}: {len(rep.written)} frames written, {rep.skipped} already there, "
+          f"{len(rep.failures)} unreadable")
     for f in rep.failures:
         print(f"  {f}", file=sys.stderr)
     return 0 if rep.ok else 1
 
 
 def cmd_calibrate(args) -> int:
+    """Run ``autolabel calibrate``: write ``rig.json``, or with ``--patterns`` the calibration patterns."""
     from .calibrate import calibrate_folder, generate_patterns
 
     if args.patterns:
@@ -106,18 +112,20 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_export(args) -> int:
+    """Run ``autolabel export``: write a dataset as one npz or parquet file."""
     from .datasets import export_npz, export_parquet
 
     if args.format == "npz":
         out = export_npz(args.dataset, args.out or str(Path(args.dataset).with_suffix(".npz")))
     else:
-        out = export_parquet(args.dataset, args.out or str(Path(args.dataset).with_name(Path(args.dataset).stem + "-export.parquet")),
-                             images=args.images)
+        default = Path(args.dataset).with_name(Path(args.dataset).stem + "-export.parquet")
+        out = export_parquet(args.dataset, args.out or str(default), images=args.images)
     print(f"wrote {out}")
     return 0
 
 
 def cmd_inspect(args) -> int:
+    """Run ``autolabel inspect``: write contact sheets, plots and an HTML page of a dataset's fits."""
     from .report import inspect_dataset
 
     frames = args.frames.split(",") if args.frames else None
@@ -127,6 +135,7 @@ def cmd_inspect(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Build the ``autolabel`` argument parser, one sub-command per ``cmd_*`` function."""
     p = argparse.ArgumentParser(prog="autolabel", description="3D fingertip labels from two-mirror phone footage.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -205,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``) and return the exit status."""
     from .errors import AutolabelError
 
     args = build_parser().parse_args(argv)

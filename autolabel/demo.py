@@ -31,6 +31,7 @@ class DemoReport:
     seconds: float
 
     def summary(self) -> str:
+        """Return the report as lines of text: paths, frame counts, errors and time."""
         e, r = self.tip_error_mm, self.rotation_error_deg
         lines = [
             f"session   {self.session}",
@@ -41,18 +42,19 @@ class DemoReport:
         ]
         if len(e):
             lines += [
-                f"tip error vs ground truth (accepted): median {np.median(e):.2f} mm, p95 {np.percentile(e, 95):.2f} mm, max {e.max():.2f} mm",
+                f"tip error vs ground truth (accepted): median {np.median(e):.2f} mm, "
+                f"p95 {np.percentile(e, 95):.2f} mm, max {e.max():.2f} mm",
                 f"axis error (accepted): median {np.median(self.axis_error_deg):.2f}°, "
                 f"p95 {np.percentile(self.axis_error_deg, 95):.2f}° (the phalanx direction)",
                 f"rotation error (accepted): median {np.median(r):.2f}°, p95 {np.percentile(r, 95):.2f}° "
                 "(includes roll about the axis, which silhouettes barely show)",
             ]
         lines.append(f"time      {self.seconds:.1f} s")
-        return "\n".join(l for l in lines if l)
+        return "\n".join(line for line in lines if line)
 
 
 def rotation_error_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Geodesic angle between rotation stacks ``(N, 3, 3)``, degrees."""
+    """Compute the geodesic angle between rotation stacks ``(N, 3, 3)``, in degrees."""
     c = (np.trace(np.einsum("nji,njk->nik", Ra, Rb), axis1=1, axis2=2) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
@@ -63,7 +65,7 @@ def run_demo(
     hand: str = "right",
     digit: str = "index",
     noise: bool = True,
-    settings: LabelSettings = LabelSettings(),
+    settings: LabelSettings = LabelSettings(),  # noqa: B008 (a frozen dataclass: immutable)
     progress: bool = True,
 ) -> DemoReport:
     """Synthesise a session, label it, draw a few fits and compare with the ground truth.
@@ -97,4 +99,5 @@ def run_demo(
     if sheets:
         overlay = out / "overlay.png"
         shutil.copyfile(sheets[0], overlay)
-    return DemoReport(truth.path, dataset, overlay, report, rep.frames, rep.accepted, tip_err, rot_err, axis_err, time.perf_counter() - t0)
+    return DemoReport(truth.path, dataset, overlay, report, rep.frames, rep.accepted, tip_err, rot_err, axis_err,
+                      time.perf_counter() - t0)

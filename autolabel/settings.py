@@ -32,7 +32,7 @@ T = TypeVar("T")
 
 
 def to_dict(settings: Any) -> Any:
-    """``settings`` (a dataclass, possibly nested) as JSON types: dicts, lists, numbers, strings."""
+    """Convert ``settings`` (a dataclass, possibly nested) to JSON types: dicts, lists, numbers, strings."""
     if dataclasses.is_dataclass(settings) and not isinstance(settings, type):
         return {f.name: to_dict(getattr(settings, f.name)) for f in dataclasses.fields(settings)}
     if isinstance(settings, Mapping):
@@ -76,7 +76,7 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
 
 
 def _freeze(value: Any) -> Any:
-    """Lists (from JSON) as tuples, so that frozen settings stay hashable."""
+    """Turn lists (from JSON) into tuples, so that frozen settings stay hashable."""
     if isinstance(value, list):
         return tuple(_freeze(v) for v in value)
     return value
@@ -98,7 +98,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str | None = None) -
     Raises
     ------
     SettingsError
-        naming the key when ``data`` has a key that is not a field of ``cls``, or a value of
+        Naming the key when ``data`` has a key that is not a field of ``cls``, or a value of
         the wrong type, or one the dataclass itself refuses.
     """
     where = where or cls.__name__

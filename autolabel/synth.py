@@ -413,7 +413,7 @@ class SessionTruth:
 
 
 def truth_prep(truth: SessionTruth, i: int, rig: Rig, mesh: Mesh, on_vertex: bool = False):
-    """What a perfect front end would find on frame ``i``: a :class:`~autolabel.targets.FramePrep`.
+    """Return what a perfect front end would find on frame ``i``: a :class:`~autolabel.targets.FramePrep`.
 
     The true distal-phalanx masks as the refined masks, the projected tip vertex as each
     view's 2D tip (``on_vertex`` marks it as such for the fit), the phalanx's image direction

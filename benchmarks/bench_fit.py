@@ -13,7 +13,8 @@ Per session and variant: tip-vertex error (median, p95, max, mm), full rotation 
 (geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
 the fit alone after compilation (one chunk is fitted first to compile; the whole session is
 then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
-two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper weight map, matched target, runs of 16 frames):
+two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper
+weight map, matched target, runs of 16 frames):
 
 * solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
 * ``cold``: ``restart_every=1``, every frame from its geometric initialisation;
@@ -62,7 +63,7 @@ VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip"
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
-    """Settings of a variant and the source of its targets."""
+    """Return the settings of a variant and the source of its targets."""
     r = dataclasses.replace
     table = {
         "base": (base, "detected"),
@@ -103,7 +104,8 @@ def run_fit(mesh_arrays, cams, frames, settings, compiled: set):
 
 
 def fmt_row(cells, widths):
-    return "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    pairs = enumerate(zip(cells, widths, strict=True))
+    return "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in pairs)
 
 
 def main(argv=None) -> int:
@@ -170,7 +172,8 @@ def main(argv=None) -> int:
                 usable = np.asarray(out.usable)
                 if name == "smoothed":
                     R = np.asarray(out.pose.rotation, np.float64)
-                    tips = np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64)) + np.asarray(out.pose.translation)
+                    tips = (np.einsum("nij,j->ni", R, np.asarray(mesh.tip, np.float64))
+                            + np.asarray(out.pose.translation))
                     use = good & usable
                     h = smooth.choose_half_window(tips, use)
                     R_s, tips_s = smooth.smooth_rotations(R, use, h), smooth.smooth_track(tips, use, h)
@@ -180,7 +183,8 @@ def main(argv=None) -> int:
                     masks=noise_name, combo=f"{hand}-{digit}", variant=name,
                     tip_med=np.median(tip_e[good]), tip_p95=np.percentile(tip_e[good], 95), tip_max=tip_e[good].max(),
                     rot_med=np.median(rot_e[good]), rot_p95=np.percentile(rot_e[good], 95),
-                    steps=steps[good].mean(), fails=int(np.sum(~usable[good])), maxed=float(np.mean(np.isin(res[good], MAXED))),
+                    steps=steps[good].mean(), fails=int(np.sum(~usable[good])),
+                    maxed=float(np.mean(np.isin(res[good], MAXED))),
                     n=int(good.sum()),
                     no_tip=int(np.sum(~good)), warm=float(np.asarray(out.warm)[good].mean()),
                     fps=n_frames / fit_s, compile_s=compile_s, prep_ms=1e3 * prep_s,

@@ -1,4 +1,4 @@
-"""Quality flags vs ground truth: how well do the thresholds separate good labels from bad ones?
+"""Quality flags vs ground truth: how well the thresholds separate good labels from bad ones.
 
 Labels noisy synthetic sessions (all four hand/digit combinations, with the default and with
 harsher mask noise) with every threshold switched off, then replays
@@ -6,10 +6,11 @@ harsher mask noise) with every threshold switched off, then replays
 thresholds, on the same chunks and context as :func:`~autolabel.label.label_sessions`.
 
 A frame is *bad* when its label, the tip its row carries (the smoothed track at that frame;
-a fit that failed the fit checks is left out of the track), is more than 5 mm from the truth. Prints, for the defaults and for
-each grid point, the share of bad labels rejected (want ≥ 90 %) and of good ones rejected
-(want ≤ 5 %); then the same for each frame's own fit (``tip_fit``), which is what the fit
-checks alone see; and the errors of the labels written.
+a fit that failed the fit checks is left out of the track), is more than 5 mm from the
+truth. Prints, for the defaults and for each grid point, the share of bad labels rejected
+(want ≥ 90 %) and of good ones rejected (want ≤ 5 %); then the same for each frame's own
+fit (``tip_fit``), which is what the fit checks alone see; and the errors of the labels
+written.
 
     python benchmarks/bench_flags.py [--frames 48] [--quick] [--data DIR]
 
@@ -78,7 +79,7 @@ def main() -> None:
         print(f"replaying the dataset of {tmp}")
     else:
         truths = {name: synth.make_session(tmp / name, hand, digit, "tap", n, noise=noise, seed=seed, rgb=True)
-                  for name, (hand, digit, noise, seed) in zip(names, specs)}
+                  for name, (hand, digit, noise, seed) in zip(names, specs, strict=True)}
         t0 = time.perf_counter()
         label_sessions([tmp / name for name in names], tmp / "all.parquet", dataclasses.replace(base, quality=OFF),
                        progress=False)
@@ -103,7 +104,7 @@ def main() -> None:
     tip_err = np.stack([d["tip_error_2d_rear"], d["tip_error_2d_top"]], axis=1)
 
     def replay(q: QualitySettings):
-        """``(accepted (N,), labels (N, 3), label_sigma (N,))`` as label_sessions would write them."""
+        """Judge the tracks: ``(accepted (N,), labels (N, 3), label_sigma (N,))`` as label_sessions writes them."""
         accepted = np.zeros(len(fitted), bool)
         labels = np.full((len(fitted), 3), np.nan)
         sigma = np.full(len(fitted), np.nan)

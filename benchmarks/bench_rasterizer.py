@@ -30,7 +30,13 @@ import numpy as np
 
 from autolabel.meshes import builtin
 from autolabel.rasterizer import (
-    Camera, Pose, SilhouetteSettings, project, soft_silhouette, soft_silhouette_reference, window_origin,
+    Camera,
+    Pose,
+    SilhouetteSettings,
+    project,
+    soft_silhouette,
+    soft_silhouette_reference,
+    window_origin,
 )
 from autolabel.rasterizer._silhouette import tile_overflow
 from autolabel.rig import Rig
@@ -145,7 +151,8 @@ def main(argv=None) -> int:
                 return render(uv, faces, o, settings, depth)
             return jax.vmap(one)(cams, origin)
         def jac(pose, origin):
-            f = lambda d: frame(pose.retract(d, tip), origin)
+            def f(d):
+                return frame(pose.retract(d, tip), origin)
             return jax.jacfwd(f)(jnp.zeros(6, jnp.float32))
         return frame, jac
 
@@ -210,7 +217,8 @@ def main(argv=None) -> int:
             ratio = f"{ms / ref:10.1f}"
         print(f"{path:6} {mode:8} {what:11} {n:6d} {ms:9.3f} {ratio:>10}")
     print()
-    print(f"peak host RSS: {rss_mb:.0f} MiB" + ("" if dev_peak is None else f";  device peak: {dev_peak / 2**20:.0f} MiB"))
+    device = "" if dev_peak is None else f";  device peak: {dev_peak / 2**20:.0f} MiB"
+    print(f"peak host RSS: {rss_mb:.0f} MiB" + device)
     best = min(results[("fast", m, "jacobian")] for m in ("vmap", "lax.map"))
     best_mode = min(("vmap", "lax.map"), key=lambda m: results[("fast", m, "jacobian")])
     verdict = "MET" if best <= TARGET_MS else "NOT met"

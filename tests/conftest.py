@@ -53,7 +53,7 @@ class PhalanxMesh:
 
 
 def load_test_mesh() -> PhalanxMesh:
-    """The built-in index phalanx; a capsule stand-in if ``autolabel.meshes.builtin`` is absent."""
+    """Load the built-in index phalanx; a capsule stand-in if ``autolabel.meshes.builtin`` is absent."""
     try:
         from autolabel.meshes import builtin
     except ImportError:
@@ -86,7 +86,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)):
 
 
 def frame_with_axis(axis, roll=0.0):
-    """A rotation matrix whose first column (the mesh +x axis) is ``axis``, rolled by ``roll``."""
+    """Return a rotation matrix whose first column (the mesh +x axis) is ``axis``, rolled by ``roll``."""
     a = np.asarray(axis, float)
     a /= np.linalg.norm(a)
     helper = np.array([0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.array([1.0, 0.0, 0.0])

@@ -75,7 +75,7 @@ def look_at(center, target, up):
 def rot(rx=0.0, ry=0.0, rz=0.0):
     """Rotation from XYZ angles in degrees."""
     R = np.eye(3)
-    for axis, a in zip(np.eye(3), np.radians([rx, ry, rz])):
+    for axis, a in zip(np.eye(3), np.radians([rx, ry, rz]), strict=True):
         R = cv2.Rodrigues(axis * a)[0] @ R
     return R
 
@@ -95,8 +95,11 @@ def board_A():
 
 
 def screen_A(spec=SCREEN):
-    """Screen px → phone mm, from the documented convention: the screen's top-left corner
-    (outer edge of pixel (0, 0)) at ``top_left_mm``, rows toward -y."""
+    """Map screen px → phone mm by the documented convention.
+
+    The screen's top-left corner (outer edge of pixel (0, 0)) is at ``top_left_mm``, rows
+    toward -y.
+    """
     sx = spec.screen_mm[0] / spec.screen_px[0]
     sy = spec.screen_mm[1] / spec.screen_px[1]
     x0, y0 = spec.top_left_mm
@@ -184,7 +187,7 @@ def test_marker_corners_phone_follow_the_screen_convention():
     found = detect_markers(image, SCREEN)
     assert list(found.ids) == list(SCREEN.marker_ids)
     A = screen_A()
-    for marker_id, px in zip(found.ids, found.corners_px):
+    for marker_id, px in zip(found.ids, found.corners_px, strict=True):
         uv1 = np.column_stack([px - 10, np.ones(4)])
         expected = (uv1 @ A.T)[:, :2]
         np.testing.assert_allclose(corners[marker_id][:, :2], expected, atol=0.05)
@@ -199,8 +202,10 @@ def test_marker_corners_phone_follow_the_screen_convention():
 
 
 def _distortion_error_px(K_est, d_est, K, d, lo=32, hi=224):
-    """Largest disagreement (px) between the true and estimated lens distortion, as the
-    displacement each model applies to a pixel, over the central part of the view."""
+    """Measure the largest disagreement (px) between the true and estimated lens distortion.
+
+    As the displacement each model applies to a pixel, over the central part of the view.
+    """
     u, v = np.meshgrid(np.linspace(lo, hi, 12), np.linspace(lo, hi, 12))
     px = np.column_stack([u.ravel(), v.ravel()]).reshape(-1, 1, 2)
 
@@ -316,7 +321,8 @@ def test_refuses_poor_coverage():
     # Every view of the board sits in the same corner of the image: RMS is fine, but the
     # lens is only measured there.
     tex = board_texture()
-    poses = [(tx, ty, rz, -24, -18, 130) for tx, ty, rz in [(0, 0, 0), (15, 0, 5), (-15, 0, -5), (0, 15, 0), (0, -15, 10)]]
+    shifts = [(0, 0, 0), (15, 0, 5), (-15, 0, -5), (0, 15, 0), (0, -15, 10)]
+    poses = [(tx, ty, rz, -24, -18, 130) for tx, ty, rz in shifts]
     boards = [render_board(p, K_TOP, DIST_TOP, tex) for p in poses]
     res = calibrate_intrinsics(boards, BOARD)
     assert res.n_images_used == len(poses) and res.rms_px < 0.3 and res.coverage < 0.2
@@ -328,7 +334,8 @@ def test_refuses_poor_coverage():
 
 def test_refuses_a_high_rms(top_views):
     boards, screen, _, _ = top_views
-    with pytest.raises(CalibrationError, match=r"top: board reprojection RMS 0\.\d+ px exceeds 0\.01 px \(worst: image \d"):
+    message = r"top: board reprojection RMS 0\.\d+ px exceeds 0\.01 px \(worst: image \d"
+    with pytest.raises(CalibrationError, match=message):
         calibrate_view(boards, screen, BOARD, SCREEN, thresholds=Thresholds(max_rms_px=0.01), view="top")
 
 
@@ -336,7 +343,8 @@ def test_refuses_a_high_rms(top_views):
 def test_refuses_a_screen_image_without_markers(how, top_views):
     boards, screen, _, _ = top_views
     bad = np.fliplr(screen).copy() if how == "mirrored" else np.full_like(screen, 255)
-    with pytest.raises(CalibrationError, match=r"top: screen image: 0 screen markers found \[\], need at least 2 .*un-mirrored"):
+    message = r"top: screen image: 0 screen markers found \[\], need at least 2 .*un-mirrored"
+    with pytest.raises(CalibrationError, match=message):
         calibrate_view(boards, bad, BOARD, SCREEN, view="top")
 
 

@@ -5,10 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import make_spec  # noqa: E402  (tests/ is on sys.path under pytest)
 
 from autolabel.rasterizer import Camera, project
-
-from conftest import make_spec  # noqa: E402  (tests/ is on sys.path under pytest)
 
 
 def _random_rotation(rng):
@@ -95,7 +94,11 @@ def test_points_on_and_behind_camera_plane_are_finite(cam_spec, distorted):
     # Gradients with respect to the points and to every camera parameter stay finite.
     jac = jax.jacfwd(lambda X: project(cam, X)[0])(world)
     assert np.all(np.isfinite(np.asarray(jac)))
-    g_pts, g_cam = jax.grad(lambda X, c: jnp.sum(project(c, X)[0]) + jnp.sum(project(c, X)[1]), argnums=(0, 1))(world, cam)
+
+    def total(X, c):
+        return jnp.sum(project(c, X)[0]) + jnp.sum(project(c, X)[1])
+
+    g_pts, g_cam = jax.grad(total, argnums=(0, 1))(world, cam)
     assert np.all(np.isfinite(np.asarray(g_pts)))
     for leaf in jax.tree.leaves(g_cam):
         assert np.all(np.isfinite(np.asarray(leaf)))

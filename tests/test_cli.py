@@ -53,7 +53,7 @@ def _ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
 
 
 def _error_line(proc: subprocess.CompletedProcess) -> str:
-    """The single error line of a failed command (exit status 1: bad input; no traceback)."""
+    """Return the single error line of a failed command (exit status 1: bad input; no traceback)."""
     assert proc.returncode == 1, f"exit {proc.returncode}\nstderr:\n{proc.stderr}"
     assert "Traceback" not in proc.stderr, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]

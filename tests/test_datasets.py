@@ -18,8 +18,19 @@ import pytest
 
 import autolabel
 from autolabel.datasets import (
-    CLASS_NAMES, SCHEMA, DatasetError, DatasetWriter, export_npz, export_parquet, iter_batches, load, make_row,
-    metadata, mixup, mixup_pairs, read_table,
+    CLASS_NAMES,
+    SCHEMA,
+    DatasetError,
+    DatasetWriter,
+    export_npz,
+    export_parquet,
+    iter_batches,
+    load,
+    make_row,
+    metadata,
+    mixup,
+    mixup_pairs,
+    read_table,
 )
 from autolabel.datasets._schema import IMAGE_STRUCT, rows_to_table
 from autolabel.datasets._writer import MANIFEST, part_name
@@ -39,7 +50,7 @@ def _rotation(rng) -> np.ndarray:
 
 
 def _session(tmp_path: Path, name: str, n_frames: int, size: int = SIZE, seed: int = 0) -> Path:
-    """A session folder with rig.json and random RGB view images."""
+    """Write a session folder with rig.json and random RGB view images."""
     rng = np.random.default_rng(seed)
     folder = tmp_path / name
     for view in ("rear", "top"):

@@ -9,12 +9,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from conftest import DIST, EYE_MM, TARGET_MM, make_spec
 
 from autolabel.geometry import (
-    camera_centre, depth_at_plane, depth_of, phalanx_axis, pixel_rays, project_points, triangulate,
+    camera_centre,
+    depth_at_plane,
+    depth_of,
+    phalanx_axis,
+    pixel_rays,
+    project_points,
+    triangulate,
 )
-
-from conftest import DIST, EYE_MM, TARGET_MM, make_spec
 
 
 @pytest.fixture(scope="module")
@@ -110,4 +115,5 @@ def test_phalanx_axis_needs_two_views_and_distinct_planes(cameras):
     uv = np.stack([project_points(c, X)[0] for c in cameras])
     axes = np.array([[1.0, 0.0], [0.0, 1.0]])
     assert phalanx_axis(cameras, np.array([uv[0], [np.nan, np.nan]]), axes, X, 3.0) is None
-    assert phalanx_axis([cameras[0], cameras[0]], np.stack([uv[0], uv[0]]), np.stack([axes[0], axes[0]]), X, 3.0) is None
+    same = [cameras[0], cameras[0]]
+    assert phalanx_axis(same, np.stack([uv[0], uv[0]]), np.stack([axes[0], axes[0]]), X, 3.0) is None

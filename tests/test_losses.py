@@ -17,11 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from autolabel.conventions import VIEWS
 from autolabel import losses, synth
+from autolabel.conventions import VIEWS
 from autolabel.fit import stack
-from autolabel.meshes import builtin
-from autolabel.meshes import MeshArrays
+from autolabel.meshes import MeshArrays, builtin
 from autolabel.rasterizer import Pose, SilhouetteSettings, so3_log, soft_silhouette_reference
 from autolabel.rig import load_rig
 
@@ -52,7 +51,7 @@ def project_cv(cam, X):
 
 
 def full_silhouette(cam, mesh, R, t, sigma=1.0, tile=64):
-    """The dense soft silhouette over the whole view, ``(H, W)`` float64, tile by tile."""
+    """Render the dense soft silhouette over the whole view, ``(H, W)`` float64, tile by tile."""
     X = mesh.vertices @ R.T + t
     uv = jnp.asarray(project_cv(cam, X), jnp.float32)
     depth = jnp.asarray((X @ np.asarray(cam.R, np.float64).T + np.asarray(cam.t, np.float64))[:, 2], jnp.float32)
@@ -224,10 +223,11 @@ def _box_mean(img, centres_u, centres_v, s):
 
 @pytest.mark.parametrize("parity", [0, 1])
 def test_scale2_targets_sit_where_the_samples_are(scene, parity):
-    """Sample ``[i, j]`` is the view point ``origin + 2 (j, i)``; its binary target must be the
-    mask averaged over the 2×2-pixel square centred there, and the column / row targets the
-    mask sums over that square's columns / rows. A half-pixel offset here shifts the optimum
-    of eqs. (1) and (3) by half a pixel.
+    """Sample ``[i, j]`` is the view point ``origin + 2 (j, i)``.
+
+    Its binary target must be the mask averaged over the 2×2-pixel square centred there, and
+    the column / row targets the mask sums over that square's columns / rows. A half-pixel
+    offset here shifts the optimum of eqs. (1) and (3) by half a pixel.
     """
     settings = losses.LossSettings(target="binary")
     views = targets(scene, scene["masks"], settings, window=64, scale=2, parity=parity)
@@ -303,8 +303,11 @@ def test_matched_target_profile():
 
 
 def test_matched_target_is_a_closed_surface_silhouette():
-    """A two-sided rectangle (front and back layers, as on a closed mesh's contour) renders as
-    its filled mask's matched target; the binary mask differs from it by ~0.25 on the contour."""
+    """A two-sided rectangle renders as its filled mask's matched target.
+
+    Front and back layers, as on a closed mesh's contour; the binary mask differs from it by
+    ~0.25 on the contour.
+    """
     u0, u1, v0, v1 = 33.5, 93.5, 43.5, 83.5  # the rectangle's edges lie between pixel centres
     uv = jnp.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], jnp.float32)
     faces = jnp.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], jnp.int32)

@@ -15,6 +15,7 @@ from autolabel.conventions import DIGITS
 from autolabel.meshes import Mesh, MeshError, builtin, load_mano, load_mesh
 from autolabel.meshes._builtin import _unit_mesh
 from autolabel.meshes._mano import MANO_TIPS, nail_direction_by_flatness
+
 # Anatomical ranges (mm) of the distal phalanx with its soft tissue: (length, width).
 RANGES = {"thumb": ((22.0, 25.0), (18.0, 20.0)), "index": ((18.0, 21.0), (15.0, 17.0))}
 
@@ -248,19 +249,22 @@ def _tube_section(phi: np.ndarray) -> np.ndarray:
 
 
 def _synthetic_mano(index_tip: int = MANO_TIPS["index"]):
-    """A MANO-layout model: a 30 mm finger tube, rounded at the end, skinned to joint 3 from
-    x = 15 mm on; the rest of the 778 vertices unused. Returns (model dict in metres, tube
-    frame rotation R0 (template = R0 @ tube + t0), ring vertex ids (stations, ring))."""
+    """Build a MANO-layout model: a 30 mm finger tube, rounded at the end.
+
+    It is skinned to joint 3 from x = 15 mm on; the rest of the 778 vertices are unused.
+    Returns (model dict in metres, tube frame rotation R0 (template = R0 @ tube + t0), ring
+    vertex ids (stations, ring)).
+    """
     phi = 2 * np.pi * np.arange(_RING) / _RING
     scale = np.ones(len(_STATIONS))
     scale[-3:] = [0.8, 0.55, 0.3]  # the rounded end
     tube = [np.column_stack([np.full(_RING, x), _tube_section(phi) * k])
-            for x, k in zip(_STATIONS, scale)]
+            for x, k in zip(_STATIONS, scale, strict=True)]
     tube = np.concatenate(tube + [[[_STATIONS[-1] + 2.0, 0.0, 0.0]]])  # apex last
     ids = np.concatenate([400 + np.arange(len(tube) - 1), [index_tip]])  # apex at 320
     rings = ids[:-1].reshape(len(_STATIONS), _RING)
     faces = []
-    for a, b in zip(rings[:-1], rings[1:]):  # outward: (∂phi, ∂x) with phi from +y to +z
+    for a, b in zip(rings[:-1], rings[1:], strict=True):  # outward: (∂phi, ∂x) with phi from +y to +z
         for j in range(_RING):
             k = (j + 1) % _RING
             faces += [(a[j], a[k], b[k]), (a[j], b[k], b[j])]
@@ -286,8 +290,10 @@ def _synthetic_mano(index_tip: int = MANO_TIPS["index"]):
 
 
 def _fake_chumpy_pickle(model: dict, protocol: int, monkeypatch) -> bytes:
-    """Pickle ``model`` with v_template and weights as ``chumpy.ch.Ch`` objects, as the
-    official files hold them, from a stand-in chumpy that exists only while pickling."""
+    """Pickle ``model`` with v_template and weights as ``chumpy.ch.Ch`` objects.
+
+    As the official files hold them, from a stand-in chumpy that exists only while pickling.
+    """
     package, module = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch")
 
     class Ch:  # chumpy pickles its __dict__: the array under "x" plus bookkeeping

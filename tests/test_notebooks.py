@@ -26,7 +26,7 @@ CELL_TIMEOUT_S = 300
 
 @pytest.fixture(scope="module")
 def kernel_env(tmp_path_factory):
-    """A kernelspec for ``sys.executable`` on ``JUPYTER_PATH`` and a shared demo folder."""
+    """Provide a kernelspec for ``sys.executable`` on ``JUPYTER_PATH`` and a shared demo folder."""
     root = tmp_path_factory.mktemp("notebooks")
     spec = root / "jupyter" / "kernels" / KERNEL
     spec.mkdir(parents=True)

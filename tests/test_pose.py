@@ -87,7 +87,9 @@ def test_gradients_finite_at_zero_rotation():
     Jr = np.asarray(jax.jit(jax.jacrev(so3_exp))(zero))
     np.testing.assert_allclose(Jr, J, atol=1e-7)
     # log ∘ exp is the identity: its Jacobian at 0 is I, in both modes.
-    roundtrip = lambda w: so3_log(so3_exp(w))
+    def roundtrip(w):
+        return so3_log(so3_exp(w))
+
     np.testing.assert_allclose(np.asarray(jax.jit(jax.jacfwd(roundtrip))(zero)), np.eye(3), atol=1e-6)
     np.testing.assert_allclose(np.asarray(jax.jit(jax.jacrev(roundtrip))(zero)), np.eye(3), atol=1e-6)
     g = jax.jit(jax.grad(lambda w: jnp.sum(so3_exp(w) * jnp.arange(9.0).reshape(3, 3))))(zero)
@@ -151,7 +153,9 @@ def test_retract_with_pivot_keeps_pivot_fixed():
     for dw in [np.array([0.2, -0.1, 0.3]), np.array([0.0, 0.0, 1.5]), np.array([1e-6, 0, 0])]:
         delta = jnp.asarray(np.concatenate([dw, np.zeros(3)]), jnp.float32)
         moved = pose.retract(delta, pivot)
-        np.testing.assert_allclose(np.asarray(moved.apply(pivot[None])[0]), np.asarray(pose.apply(pivot[None])[0]), atol=1e-4)
+        np.testing.assert_allclose(
+            np.asarray(moved.apply(pivot[None])[0]), np.asarray(pose.apply(pivot[None])[0]), atol=1e-4
+        )
         # The rotation increment acts in the mesh frame: R' = R0 exp(dw).
         np.testing.assert_allclose(
             np.asarray(moved.rotation), np.asarray(pose.rotation) @ cv2.Rodrigues(dw)[0], atol=2e-6)

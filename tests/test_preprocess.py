@@ -16,6 +16,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from autolabel.errors import RigError
 from autolabel.io import read_rgb
 from autolabel.preprocess import (
     FrameError,
@@ -28,11 +29,10 @@ from autolabel.preprocess import (
     view_homography,
     warp_view,
 )
-from autolabel.errors import RigError
 
 
 def write_rig(path, rois: dict, size=(64, 48)):
-    """A rig.json with simple cameras; only ``image_size`` and ``roi`` matter here."""
+    """Write a rig.json with simple cameras; only ``image_size`` and ``roi`` matter here."""
     w, h = size
     views = {}
     for name, roi in rois.items():
@@ -45,16 +45,20 @@ def write_rig(path, rois: dict, size=(64, 48)):
 
 
 def ramp_view(w, h, slope_x=2.5, slope_y=1.5, colour=(1.0, 0.6, 0.3)):
-    """A linear ramp: bilinear resampling reproduces it exactly, so any residual is a
-    geometric error (a half-pixel shift costs ``slope / 2`` grey levels)."""
+    """Draw a linear ramp, which bilinear resampling reproduces exactly.
+
+    So any residual is a geometric error (a half-pixel shift costs ``slope / 2`` grey levels).
+    """
     u, v = np.meshgrid(np.arange(w), np.arange(h))
     grey = 10 + slope_x * u + slope_y * v
     return np.clip(np.stack([grey * c + 20 * (1 - c) for c in colour], -1), 0, 255).round().astype(np.uint8)
 
 
 def box_roi(c0, r0, bw, bh, mirrored=False):
-    """The ROI of the pixel box ``[c0, c0 + bw) × [r0, r0 + bh)``: its outer edges, in
-    pixel-centre coordinates. ``mirrored`` lists it left-right reversed."""
+    """Return the ROI of the pixel box ``[c0, c0 + bw) × [r0, r0 + bh)``.
+
+    Its outer edges, in pixel-centre coordinates. ``mirrored`` lists it left-right reversed.
+    """
     x0, y0, x1, y1 = c0 - 0.5, r0 - 0.5, c0 + bw - 0.5, r0 + bh - 0.5
     if mirrored:
         return np.array([[x1, y0], [x0, y0], [x0, y1], [x1, y1]])
@@ -70,8 +74,10 @@ def test_full_frame_roi_is_identity():
 
 
 def test_box_roi_matches_resize_grid_and_unmirrors():
-    """A view upsampled 2× into a box by cv2.resize comes back exactly (pixel-centre convention),
-    and the left-right reflected copy, with its ROI listed reversed, comes back un-mirrored."""
+    """A view upsampled 2× into a box by cv2.resize comes back exactly (pixel-centre convention).
+
+    And the left-right reflected copy, with its ROI listed reversed, comes back un-mirrored.
+    """
     w, h = 64, 48
     view = ramp_view(w, h)
     frame = np.zeros((200, 300, 3), np.uint8)
@@ -126,8 +132,11 @@ def textured_view(size, seed, text):
 
 
 def render_raw(frame_size, views_rois):
-    """Raw frame with each view image warped into its ROI by the documented homography,
-    written out here: roi[k] ↔ view outer corner k, in pixel-centre coordinates."""
+    """Render a raw frame with each view image warped into its ROI by the documented homography.
+
+    The homography is written out here: roi[k] ↔ view outer corner k, in pixel-centre
+    coordinates.
+    """
     W, H = frame_size
     raw = np.zeros((H, W, 3), np.uint8)
     for view, roi in views_rois:

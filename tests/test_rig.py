@@ -5,11 +5,10 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import EYE_MM, TARGET_MM, make_spec
 
 from autolabel.rasterizer import project
 from autolabel.rig import SCHEMA, Rig, RigError, load_rig, rig_from_json, save_rig
-
-from conftest import EYE_MM, TARGET_MM, make_spec
 
 
 def _rig():
@@ -46,7 +45,9 @@ def test_save_load_roundtrip(tmp_path):
     assert back.rois["top"] is None
     # Same cameras, same pixels.
     pts = jnp.asarray(TARGET_MM + np.random.default_rng(0).normal(size=(5, 3)) * 5, jnp.float32)
-    np.testing.assert_allclose(np.asarray(project(back["rear"], pts)[0]), np.asarray(project(rig["rear"], pts)[0]), atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(project(back["rear"], pts)[0]), np.asarray(project(rig["rear"], pts)[0]), atol=1e-4
+    )
     # Saving again overwrites in place.
     save_rig(back, path)
     assert load_rig(path).views == ("rear", "top")

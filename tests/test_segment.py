@@ -58,7 +58,7 @@ NO_FINGER = {0, 1, 2, 3, 8}
 
 
 def session_views(seed=0, noise_sd=1.5):
-    """Views (N, H, W, 3) uint8 and truth masks (N, H, W): frames in NO_FINGER are empty."""
+    """Make views (N, H, W, 3) uint8 and truth masks (N, H, W): frames in NO_FINGER are empty."""
     rng = np.random.default_rng(seed)
     bg = background(seed)
     views, truths, k = [], [], 0
@@ -105,7 +105,7 @@ def test_fitted_on_named_frames_recognises_an_unseen_empty_frame():
     fresh = np.clip(other.astype(float) + rng.normal(0, 1.5, other.shape), 0, 255).astype(np.uint8)
     masks = seg(np.concatenate([fresh, views[4:8]]), "top")
     assert is_no_finger(masks[0]) and is_no_finger(masks[1])
-    assert min(iou(m, t) for m, t in zip(masks[2:], truth[4:8])) >= 0.85
+    assert min(iou(m, t) for m, t in zip(masks[2:], truth[4:8], strict=True)) >= 0.85
 
 
 def test_background_difference_alone_is_not_skin_prior_alone():

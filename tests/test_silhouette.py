@@ -1,6 +1,8 @@
-"""Soft silhouettes: the tiled fast path against the dense SoftRas formula, the 0.5 level set
-against an independent OpenCV polygon-fill rasterizer, pose Jacobians against finite
-differences, degenerate geometry, and jit/vmap batching.
+"""Soft silhouettes: the tiled fast path, its level set, its Jacobians, degenerate geometry, batching.
+
+The fast path is checked against the dense SoftRas formula, the 0.5 level set against an
+independent OpenCV polygon-fill rasterizer, pose Jacobians against finite differences; then
+degenerate geometry and jit/vmap batching.
 
 Figures in the docstrings were measured with the built-in index phalanx (260 faces at the
 time) at ~2.5 px/mm, 64² window, CPU float32/float64; the assertions leave room around them.
@@ -15,14 +17,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
 
 from autolabel.rasterizer import (
-    Pose, SilhouetteSettings, project, render_silhouette, soft_silhouette, soft_silhouette_reference, window_origin,
+    Pose,
+    SilhouetteSettings,
+    project,
+    render_silhouette,
+    soft_silhouette,
+    soft_silhouette_reference,
+    window_origin,
 )
 from autolabel.rasterizer._silhouette import tile_overflow
 from autolabel.rig import Rig
-
-from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
 
 POSE_NAMES = ("end_on", "end_away", "sideways", "oblique")
 
@@ -106,8 +113,11 @@ def hard_silhouette(uv_view, faces, image_size, supersample=8, shift=8):
 
 @pytest.fixture
 def x64():
-    """float64 for one test, restored afterwards (function scope on purpose: a wider scope
-    would leave x64 on for every later test of the module)."""
+    """Enable float64 for one test, restored afterwards.
+
+    Function scope on purpose: a wider scope would leave x64 on for every later test of the
+    module.
+    """
     with jax.enable_x64(True):
         yield
     assert jnp.zeros(1).dtype == jnp.float32
@@ -240,9 +250,11 @@ def _overflow_scaled(camera, world, faces, origin, scale, settings):
 
 @pytest.mark.parametrize("scale", [1.5, 2.0])
 def test_scaled_window_fast_equals_dense_and_level_set(mesh, camera, cam_spec, poses, scale):
-    """A 32² window at pitch `scale` covers the finger: fast = dense (measured ≤ 8e-6), and
-    its 0.5 level set samples the hard silhouette at view pixels origin + scale·(j, i)
-    (IoU measured 0.986 at 1.5, 0.995 at 2; 0.93/0.91 against the truth shifted by 1 px)."""
+    """A 32² window at pitch `scale` covers the finger: fast = dense (measured ≤ 8e-6).
+
+    Its 0.5 level set samples the hard silhouette at view pixels origin + scale·(j, i) (IoU
+    measured 0.986 at 1.5, 0.995 at 2; 0.93/0.91 against the truth shifted by 1 px).
+    """
     faces = jnp.asarray(mesh.faces)
     world64 = _world(mesh, poses, "oblique")
     world = jnp.asarray(world64, jnp.float32)
@@ -273,7 +285,7 @@ def test_scaled_window_fast_equals_dense_and_level_set(mesh, camera, cam_spec, p
 
 
 def test_scaled_window_same_as_view_pixels_it_samples(mesh, camera, poses):
-    """scale = 2 with origin o equals scale = 1 with the even view pixels picked out."""
+    """Scale = 2 with origin o equals scale = 1 with the even view pixels picked out."""
     faces = jnp.asarray(mesh.faces)
     world = jnp.asarray(_world(mesh, poses, "sideways"), jnp.float32)
     s1 = SilhouetteSettings(sigma=1.0, window=64, **ROOMY)
@@ -286,7 +298,7 @@ def test_scaled_window_same_as_view_pixels_it_samples(mesh, camera, poses):
 
 
 def test_derivative_wrt_scale(x64, mesh, cam_spec, poses):
-    """d A / d scale: fast (custom JVP, inv_sigma tangent) vs dense vs central differences."""
+    """Derivative d A / d scale: fast (custom JVP, inv_sigma tangent) vs dense vs central differences."""
     cam = cam_spec.camera(np.float64)
     faces = jnp.asarray(mesh.faces)
     world = jnp.asarray(_world(mesh, poses, "oblique"), jnp.float64)
@@ -297,7 +309,9 @@ def test_derivative_wrt_scale(x64, mesh, cam_spec, poses):
 
     @functools.partial(jax.jit, static_argnames="dense")
     def d_scale(sc, dense):
-        f = lambda x: _render_scaled.__wrapped__(cam, world, faces, origin, x, s, dense)
+        def f(x):
+            return _render_scaled.__wrapped__(cam, world, faces, origin, x, s, dense)
+
         return jax.jvp(f, (sc,), (jnp.ones_like(sc),))[1]
 
     sc = jnp.asarray(scale, jnp.float64)
@@ -322,7 +336,7 @@ def _pose_setup(mesh, poses, name, dtype):
 
 
 def _tip_window_origin(camera, pose, verts, tip_index, settings):
-    """A window centred on the projected fingertip: small, and full of silhouette edge."""
+    """Return a window centred on the projected fingertip: small, and full of silhouette edge."""
     uv, _ = project(camera, pose.apply(verts))
     return window_origin(uv[tip_index], settings)
 
@@ -371,8 +385,11 @@ def test_pose_jacobian_matches_finite_differences(x64, mesh, cam_spec, poses, na
 
 @pytest.mark.parametrize("name", ["sideways", "end_away"])
 def test_pose_jacobian_float32_fast_vs_dense_and_reverse(mesh, camera, poses, name):
-    """float32, 32² window at the tip: jacfwd fast vs dense (measured rel. ≤ 6e-7 per
-    column), and reverse mode (jax.grad of Σ w·A) vs Jᵀw, for both paths (fast: ≤ 1.4e-6)."""
+    """Pose Jacobian in float32, 32² window at the tip: jacfwd fast vs dense, and reverse mode.
+
+    Forward: measured rel. ≤ 6e-7 per column. Reverse mode (jax.grad of Σ w·A) vs Jᵀw, for
+    both paths (fast: ≤ 1.4e-6).
+    """
     pose, verts, pivot = _pose_setup(mesh, poses, name, jnp.float32)
     faces = jnp.asarray(mesh.faces)
     s = SilhouetteSettings(sigma=1.0, window=32, **ROOMY)
@@ -396,8 +413,11 @@ _DEG_SETTINGS = SilhouetteSettings(sigma=1.0, window=32, tile=8, faces_per_tile=
 
 
 def _degenerate_scene():
-    """Window-pixel triangles (origin 0): ordinary, zero-area, repeated vertex, zero-length
-    edge, all three corners at one point, a vertex on a tile centre and on pixel centres."""
+    """Make window-pixel triangles (origin 0), ordinary and degenerate.
+
+    Ordinary, zero-area, repeated vertex, zero-length edge, all three corners at one point,
+    a vertex on a tile centre and on pixel centres.
+    """
     uv = np.array([
         [5.0, 5.0], [20.0, 6.0], [12.0, 18.0],  # 0-2 ordinary
         [22.0, 22.0], [26.0, 22.0], [30.0, 22.0],  # 3-5 collinear: zero area
@@ -413,7 +433,9 @@ def _degenerate_scene():
 @functools.partial(jax.jit, static_argnames=("settings", "dense"))
 def _uv_value_and_jac(uv, faces, origin, settings, dense=False):
     fn = soft_silhouette_reference if dense else soft_silhouette
-    f = lambda x: fn(x, faces, origin, settings)
+    def f(x):
+        return fn(x, faces, origin, settings)
+
     A = f(uv)
     J = jax.jacfwd(f)(uv)
     w = jnp.cos(jnp.arange(settings.window ** 2, dtype=uv.dtype)).reshape(settings.window, settings.window)
@@ -468,7 +490,9 @@ def test_edge_on_triangle_through_camera(cam_spec):
 
     @jax.jit
     def run(verts):
-        f = lambda v: render_silhouette(cam, v, faces, origin, s)
+        def f(v):
+            return render_silhouette(cam, v, faces, origin, s)
+
         return f(verts), jax.jacfwd(f)(verts), jax.grad(lambda v: f(v).sum())(verts)
 
     A, J, g = (np.asarray(x) for x in run(jnp.asarray(tris, jnp.float32)))
@@ -477,7 +501,7 @@ def test_edge_on_triangle_through_camera(cam_spec):
 
 
 def _near_plane_scene(mesh, spec, offset_mm):
-    """The mesh moved along the line of sight so that it straddles the camera plane."""
+    """Move the mesh along the line of sight so that it straddles the camera plane."""
     view = TARGET_MM - spec.eye
     view /= np.linalg.norm(view)
     # Tip (x = length) toward the camera; the mesh centre `offset_mm` in front of the camera.
@@ -508,8 +532,10 @@ def _check_finite_near_plane(cam, world, faces, origin, s):
 @pytest.mark.parametrize("distorted", [False, True])
 @pytest.mark.parametrize("offset_mm", [0.3, -2.0, -8.0])
 def test_phalanx_straddling_camera_plane(mesh, cam_spec, distorted, offset_mm):
-    """The phalanx pushed through the camera plane: faces with a vertex at depth ≤ z_near
-    are dropped; values and gradients stay finite."""
+    """The phalanx pushed through the camera plane: faces with a vertex at depth ≤ z_near are dropped.
+
+    Values and gradients stay finite.
+    """
     spec = cam_spec if distorted else make_spec(EYE_MM, dist=np.zeros(5))
     cam = spec.camera()
     world = jnp.asarray(_near_plane_scene(mesh, spec, offset_mm), jnp.float32)
