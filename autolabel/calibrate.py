@@ -32,6 +32,7 @@ Uses the OpenCV >= 4.7 ArUco API (``CharucoDetector``, ``ArucoDetector``,
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -994,7 +995,12 @@ def calibrate_rig(
     if errors:
         raise CalibrationError("\n".join(errors))
     rois = dict(rois or {})
-    return Rig(cameras, {v: rois.get(v) for v in cameras}), {"views": reports}
+    pitch = np.asarray(markers_spec.mm_per_px)
+    origin = np.asarray(markers_spec.top_left_mm) + 0.5 * pitch * [1.0, -1.0]  # the centre of screen pixel (0, 0)
+    phone = dataclasses.replace(PhoneGeometry(), screen_size_px=tuple(markers_spec.screen_px),
+                                screen_size_mm=tuple(markers_spec.screen_mm),
+                                screen_origin_mm=(float(origin[0]), float(origin[1]), 0.0))
+    return Rig(cameras, {v: rois.get(v) for v in cameras}, phone), {"views": reports}
 
 
 def calibrate_folder(

@@ -102,11 +102,14 @@ def cmd_calibrate(args) -> int:
         print("\n".join(f"{k}: {v}" for k, v in paths.items()))
         return 0
     out = args.out or str(Path(args.folder) / "rig.json")
-    rig, report = calibrate_folder(args.folder, out)
-    for view, r in report.items() if isinstance(report, dict) else []:
-        if isinstance(r, dict):
-            figs = {k: r[k] for k in ("rms_px", "coverage", "marker_rms_px") if k in r}
-            print(f"{view}: {figs}")
+    _, report = calibrate_folder(args.folder, out)
+    for view, r in report["views"].items():
+        intr, extr = r["intrinsics"], r["extrinsics"]
+        print(f"{view}: board reprojection RMS {intr['rms_px']:.3f} px over {intr['n_images_used']} images "
+              f"(coverage {intr['coverage']:.0%}), screen markers RMS {extr['rms_px']:.3f} px "
+              f"({extr['n_markers']} markers)")
+        for warning in r["warnings"]:
+            print(f"  warning: {warning}")
     print(f"wrote {out}")
     return 0
 
@@ -153,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--solver", default="lm", choices=("lm", "gn", "bfgs", "gd"))
     s.add_argument("--lanes", type=int, default=1, help="chunks solved side by side (vmap); >1 pays off on a GPU")
     s.add_argument("--chunk", type=int, help="frames per chunk: one part file each, the unit that --resume keeps "
-                                             "(default 32)")
+                                             "(default: LabelSettings.chunk)")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_label)
 

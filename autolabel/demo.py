@@ -65,7 +65,7 @@ def run_demo(
     hand: str = "right",
     digit: str = "index",
     noise: bool = True,
-    settings: LabelSettings = LabelSettings(),  # noqa: B008 (a frozen dataclass: immutable)
+    settings: LabelSettings = LabelSettings(),
     progress: bool = True,
 ) -> DemoReport:
     """Synthesise a session, label it, draw a few fits and compare with the ground truth.

@@ -195,7 +195,7 @@ def _masks_from_npz(path: Path, view: str, want: list[str] | None) -> dict[str, 
 
 def _components(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Labels ``(H, W)``, areas ``(K,)`` and centroids ``(K, 2)`` (x, y) of 8-connected regions."""
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    _, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     return labels, stats[1:, cv2.CC_STAT_AREA], centroids[1:]
 
 

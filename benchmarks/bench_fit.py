@@ -50,10 +50,10 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
-
 from autolabel import fit, smooth, synth  # noqa: E402
 from autolabel.meshes import MeshArrays, builtin  # noqa: E402
+
+import _common as C  # noqa: E402
 
 TARGET_FPS = 30.0
 MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in n]  # usable: the best iterate

@@ -53,24 +53,12 @@ class PhalanxMesh:
 
 
 def load_test_mesh() -> PhalanxMesh:
-    """Load the built-in index phalanx; a capsule stand-in if ``autolabel.meshes.builtin`` is absent."""
-    try:
-        from autolabel.meshes import builtin
-    except ImportError:
-        builtin = None
-    if builtin is not None:
-        m = builtin("index")
-        return PhalanxMesh(
-            np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32), int(m.tip_index),
-            "builtin:index",
-        )
-    import trimesh
+    """Load the built-in index phalanx."""
+    from autolabel.meshes import builtin
 
-    cap = trimesh.creation.capsule(height=12, radius=7.5, count=[10, 10])  # axis z
-    cap.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))  # z -> x
-    cap.apply_translation([-cap.vertices[:, 0].min(), 0, 0])  # DIP end at x = 0
-    v = np.asarray(cap.vertices, np.float32)
-    return PhalanxMesh(v, np.asarray(cap.faces, np.int32), int(np.argmax(v[:, 0])), "capsule")
+    m = builtin("index")
+    return PhalanxMesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32), int(m.tip_index),
+                       "builtin:index")
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)):

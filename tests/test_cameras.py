@@ -5,9 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import make_spec  # noqa: E402  (tests/ is on sys.path under pytest)
 
 from autolabel.rasterizer import Camera, project
+
+from conftest import make_spec  # noqa: E402  (tests/ is on sys.path under pytest)
 
 
 def _random_rotation(rng):

@@ -26,6 +26,8 @@ from autolabel import synth
 from autolabel.datasets import load, read_table
 from autolabel.rig import load_rig
 
+pytestmark = pytest.mark.slow  # labels or fits whole sessions
+
 REPO = Path(__file__).resolve().parents[1]
 # The same cache directory as conftest.py ("" there: the CLI's own default).
 _CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR", str(REPO / ".jax_cache"))

@@ -22,12 +22,14 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from autolabel import fit, synth, tips
+from autolabel import fit, synth
 from autolabel.conventions import VIEWS
 from autolabel.losses import FitProblem
 from autolabel.meshes import MeshArrays, builtin
 from autolabel.rig import load_rig
 from autolabel.targets import frame_targets, prepare_frame
+
+pytestmark = pytest.mark.slow  # labels or fits whole sessions
 
 SETTINGS = fit.FitSettings(tracking=fit.TrackingSettings(restart_every=8))
 COLD = dataclasses.replace(SETTINGS, tracking=fit.TrackingSettings(restart_every=1))
@@ -208,8 +210,8 @@ def test_reported_loss_is_the_final_stage_loss_at_the_pose(runs):
     for key in (("right-index", "detected"), ("left-thumb", "detected")):
         r = runs[key]
         for i in np.flatnonzero(r["ok"]):
-            pose = jax.tree.map(lambda x: jnp.asarray(x[i]), r["out"].pose)
-            views = jax.tree.map(lambda x: x[i], r["frames"].views)
+            pose = jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), r["out"].pose)
+            views = jax.tree.map(lambda x, i=i: x[i], r["frames"].views)
             problem = FitProblem(r["arrays"], r["cams"], views, loss_settings, SETTINGS.silhouette)
             expected = float(problem.loss(pose))
             got = float(r["out"].loss[i])

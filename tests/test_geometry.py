@@ -9,7 +9,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import DIST, EYE_MM, TARGET_MM, make_spec
 
 from autolabel.geometry import (
     camera_centre,
@@ -20,6 +19,8 @@ from autolabel.geometry import (
     project_points,
     triangulate,
 )
+
+from conftest import DIST, EYE_MM, TARGET_MM, make_spec
 
 
 @pytest.fixture(scope="module")

@@ -29,13 +29,15 @@ from autolabel.meshes import builtin
 from autolabel.preprocess import roi_is_mirrored, view_homography
 from autolabel.session import open_session
 
+pytestmark = pytest.mark.slow  # labels or fits whole sessions
+
 # Chunks of 4 frames, each fitted with its 2 × 6 frames of context as one 16-frame track.
 SETTINGS = LabelSettings(chunk=4)
 N_FRAMES, N_EMPTY = 10, 2
 
 
 def _rel_error_rows(d, truth):
-    """Indices into the truth of the dataset's rows (by frame stem)."""
+    """Return the indices into the truth of the dataset's rows (by frame stem)."""
     order = {s: i for i, s in enumerate(truth.stems)}
     return np.array([order[f] for f in d["frame"]])
 
@@ -51,7 +53,7 @@ def _read_gray(path: Path) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def labelled(tmp_path_factory):
-    """A clean right-index tap session (10 finger + 2 empty frames), labelled once."""
+    """Label a clean right-index tap session (10 finger + 2 empty frames), once."""
     root = tmp_path_factory.mktemp("label")
     truth = synth.make_session(root / "tap", "right", "index", "tap", N_FRAMES, rgb=True,
                                no_finger_frames=N_EMPTY)
@@ -239,7 +241,8 @@ def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
     for stem in truth.stems:
         views = {v: cv2.cvtColor(cv2.imread(str(s / "views" / v / f"{stem}.png")), cv2.COLOR_BGR2RGB) for v in VIEWS}
         originals[stem] = views
-        assert cv2.imwrite(str(s / "frames" / f"{stem}.png"), cv2.cvtColor(_compose_frame(views, rois), cv2.COLOR_RGB2BGR))
+        frame = cv2.cvtColor(_compose_frame(views, rois), cv2.COLOR_RGB2BGR)
+        assert cv2.imwrite(str(s / "frames" / f"{stem}.png"), frame)
     shutil.rmtree(s / "views")
 
     out = tmp_path / "raw.parquet"
@@ -292,7 +295,7 @@ def test_session_without_masks_uses_the_builtin_segmenter(tmp_path):
 
 @pytest.fixture
 def small(tmp_path):
-    """A 4-frame synthetic session with views and masks (nothing fitted)."""
+    """Write a 4-frame synthetic session with views and masks (nothing fitted)."""
     return synth.make_session(tmp_path / "small", "right", "index", "tap", 4, rgb=True, no_finger_frames=0).path
 
 

@@ -5,10 +5,11 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import EYE_MM, TARGET_MM, make_spec
 
 from autolabel.rasterizer import project
 from autolabel.rig import SCHEMA, Rig, RigError, load_rig, rig_from_json, save_rig
+
+from conftest import EYE_MM, TARGET_MM, make_spec
 
 
 def _rig():

@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
 
 from autolabel.rasterizer import (
     Pose,
@@ -30,6 +29,8 @@ from autolabel.rasterizer import (
 )
 from autolabel.rasterizer._silhouette import tile_overflow
 from autolabel.rig import Rig
+
+from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
 
 POSE_NAMES = ("end_on", "end_away", "sideways", "oblique")
 

@@ -27,7 +27,7 @@ from ..conventions import DIGITS
 from ._mesh import Mesh
 
 # Faces of a built-in mesh (the design asks for 250-450). The low end: the tiled rasterizer
-# gives each 8 x 8 px tile a fixed face budget, and a tile sees every face within ~9.4 px of
+# gives each 4 x 4 px tile a fixed face budget, and a tile sees every face within ~6.1 px of
 # its centre, through all depth layers; at ~2 px/mm that budget is the tight constraint.
 DEFAULT_FACES = 260
 _MIN_RING = 5  # vertices of the smallest ring: 5 triangles around each pole

@@ -200,7 +200,7 @@ def detect_tip(
     view: str,
     hand: str,
     digit: str,
-    settings: TipSettings = TipSettings(),  # noqa: B008 (frozen)
+    settings: TipSettings = TipSettings(),
     theta_px: float | Callable[[np.ndarray], float] | None = None,
     hint_uv=None,
 ) -> TipResult:
@@ -298,7 +298,7 @@ def detect_tips(
     hand: str,
     digit: str,
     length_mm: float,
-    settings: TipSettings = TipSettings(),  # noqa: B008 (frozen)
+    settings: TipSettings = TipSettings(),
 ) -> tuple[dict[str, TipResult], np.ndarray | None]:
     """:func:`detect_tip` in every view, with θ from the depth of the triangulated tip.
 

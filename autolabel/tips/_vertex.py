@@ -96,7 +96,7 @@ def correct_vertices(
     rig: Rig,
     tip_mm,
     length_mm: float,
-    settings: TipSettings = TipSettings(),  # noqa: B008 (frozen)
+    settings: TipSettings = TipSettings(),
 ) -> tuple[dict[str, TipResult], np.ndarray | None]:
     """Move each view's tip onto the projected tip vertex where it lies inside the silhouette.
 
