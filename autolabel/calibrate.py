@@ -44,6 +44,7 @@ import numpy as np
 
 from .conventions import VIEWS
 from .errors import CalibrationError
+from .io import write_png
 from .rasterizer import Camera
 from .rig import PhoneGeometry, Rig, load_rig, save_rig
 
@@ -314,20 +315,6 @@ def board_image(spec: BoardSpec, px_per_mm: float, margin_mm: float = 0.0) -> np
     return img
 
 
-def _write_png(path: Path, image: np.ndarray, dpi: float | None = None) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if dpi is not None:
-        try:  # PNG's pHYs chunk makes "print at actual size" give the right square size
-            from PIL import Image
-
-            Image.fromarray(image).save(path, dpi=(dpi, dpi))
-            return
-        except ImportError:
-            pass
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"{path}: could not write image")
-
-
 def write_board(path: str | os.PathLike, spec: BoardSpec, dpi: float = 300.0) -> Path:
     """Write the board as a PNG to print at 100 % scale, with half a square of margin.
 
@@ -339,7 +326,7 @@ def write_board(path: str | os.PathLike, spec: BoardSpec, dpi: float = 300.0) ->
     path = Path(path)
     square_px = int(round(spec.square_mm * dpi / 25.4))
     img = board_image(spec, square_px / spec.square_mm, margin_mm=spec.square_mm / 2)
-    _write_png(path, img, dpi=square_px / spec.square_mm * 25.4)
+    write_png(path, img, dpi=square_px / spec.square_mm * 25.4)
     return path
 
 
@@ -404,7 +391,7 @@ def generate_patterns(
     out_dir = Path(out_dir)
     board = write_board(out_dir / BOARD_FILE, board_spec, dpi)
     screen = out_dir / SCREEN_FILE
-    _write_png(screen, screen_marker_image(markers_spec))
+    write_png(screen, screen_marker_image(markers_spec))
     return {"board": board, "screen": screen}
 
 

@@ -20,7 +20,9 @@ import json
 import os
 import re
 import socket
+import struct
 import uuid
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -197,7 +199,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = Fal
         fsync_dir(path.parent)
 
 
-def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+def write_png(path: str | os.PathLike, image: np.ndarray, dpi: float | None = None) -> None:
     """Write an RGB ``(H, W, 3)`` ``uint8`` image or an ``(H, W)`` mask as PNG, atomically.
 
     Parameters
@@ -205,6 +207,8 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     path : destination; its folder is created if missing.
     image : RGB ``uint8`` (written as colour), or a 2-D array (``bool`` masks are written
         as 0/255 so that they are visible in any viewer).
+    dpi : the print resolution to record (PNG's ``pHYs`` chunk), so that "print at actual
+        size" gives the intended size (a calibration board's squares).
 
     A reader (or a resumed run) sees either the old file or the complete new one
     (:func:`atomic_write_bytes`).
@@ -217,7 +221,13 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
     if not ok:
         raise ValueError(f"{path}: OpenCV could not encode an array of shape {image.shape}, {image.dtype}")
-    atomic_write_bytes(path, data.tobytes())
+    png = data.tobytes()
+    if dpi is not None:
+        # pHYs goes right after IHDR (8-byte signature + 25-byte IHDR chunk): pixels per metre.
+        ppm = int(round(dpi / 0.0254))
+        body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
+        png = png[:33] + struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body)) + png[33:]
+    atomic_write_bytes(path, png)
 
 
 def read_rgb_stack(paths: Iterable[str | os.PathLike]) -> np.ndarray:

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from autolabel import synth
 from autolabel.meshes import builtin
 from autolabel.rasterizer import (
     Camera,
@@ -45,14 +46,8 @@ TARGET_MS = 2.0  # two-view Jacobian of one frame, amortised over the batch
 
 
 def look_at(eye, target, up):
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, float))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
+    """Place a camera at ``eye`` looking at ``target``, image ``+v`` leaning toward ``up`` (as the tests do)."""
+    return synth.look_at(eye, target, down_hint=up)
 
 
 def _unit(v):

@@ -62,15 +62,14 @@ def load_test_mesh() -> PhalanxMesh:
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)):
-    """OpenCV extrinsics ``(R, t)`` of a camera at ``eye`` looking at ``target`` (y down)."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, float))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
+    """OpenCV extrinsics ``(R, t)`` of a camera at ``eye`` looking at ``target``.
+
+    The image's ``+v`` (down) axis leans toward ``up``: these test cameras see the world
+    upside down, which exercises nothing special but keeps the tests' measured figures.
+    """
+    from autolabel.synth import look_at as synth_look_at
+
+    return synth_look_at(eye, target, down_hint=up)
 
 
 def frame_with_axis(axis, roll=0.0):

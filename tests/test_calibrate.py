@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pytest
 
+from autolabel import synth
 from autolabel.calibrate import (
     BoardSpec,
     CalibrationError,
@@ -62,14 +63,7 @@ DIST_REAR = np.zeros(5)
 
 def look_at(center, target, up):
     """OpenCV (R, t) of a camera at ``center`` looking at ``target``; ``up`` points up in the image."""
-    center, target, up = (np.asarray(a, float) for a in (center, target, up))
-    z = target - center
-    z /= np.linalg.norm(z)
-    y = -(up - up.dot(z) * z)
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    R = np.stack([x, y, z])
-    return R, -R @ center
+    return synth.look_at(center, target, down_hint=-np.asarray(up, float))
 
 
 def rot(rx=0.0, ry=0.0, rz=0.0):
