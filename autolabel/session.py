@@ -18,7 +18,7 @@ from .errors import MaskError, SessionError
 from .io import list_images, read_json, read_rgb
 from .preprocess import preprocess_session
 from .rig import Rig, load_rig
-from .segment import BackgroundSkinSegmenter, load_masks
+from .segment import BackgroundSkinSegmenter, load_masks, run_segmenter
 
 __all__ = ["MaskSource", "Session", "SessionError", "open_session"]
 
@@ -161,6 +161,6 @@ class MaskSource:
                 if imgs.shape[1:3] != (h, w):
                     raise MaskError(f"{self.session.path / 'views' / v}: views are {imgs.shape[2]}×{imgs.shape[1]}, "
                                     f"rig says {w}×{h}")
-                got = dict(zip(stems, self.segmenter(imgs, v), strict=True))
+                got = dict(zip(stems, run_segmenter(self.segmenter, imgs, v), strict=True))
             out[v] = {s: np.asarray(got.get(s, np.zeros((h, w), bool)), bool) for s in stems}
         return out

@@ -10,21 +10,21 @@ import cv2
 import numpy as np
 import pytest
 
+from autolabel.errors import MaskError
 from autolabel.io import write_png
 from autolabel.segment import (
     BackgroundSkinSegmenter,
-    MaskError,
     MaskWarning,
     Segmenter,
     check_mask,
     choose_background_frames,
-    clean_mask,
     fit_background,
     is_no_finger,
     load_masks,
     run_segmenter,
     skin_likelihood,
 )
+from autolabel.segment._background import clean_mask
 
 SIZE = 256
 SKIN = [(224, 172, 140), (150, 95, 62), (198, 134, 96)]             # light, dark, medium tones
