@@ -17,7 +17,7 @@ Chunks are written as they finish; ``resume=True`` skips the finished ones.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,7 +106,7 @@ class RunSettings:
 
 def label_chunk(
     session: Session, stems: Sequence[str], masks, mesh: Mesh, settings: LabelSettings = LabelSettings(),
-    own: slice = slice(None), run: RunSettings = RunSettings(),
+    own: slice = slice(None), run: RunSettings = RunSettings(), problems: Mapping[str, str] | None = None,
 ) -> tuple[list[dict], dict]:
     """Rows for the frames ``stems[own]`` of consecutive ``stems``, and their refined masks.
 
@@ -118,6 +118,8 @@ def label_chunk(
     masks : ``{view: {stem: (H, W) bool}}`` (:meth:`autolabel.session.MaskSource.masks`).
     mesh : the phalanx.
     settings, run : what decides the labels, and how the run executes.
+    problems : ``{stem: reason}`` for frames whose input cannot be used (from
+        :meth:`~autolabel.session.MaskSource.masks`): rejected rows with that reason.
 
     Returns
     -------
@@ -126,8 +128,10 @@ def label_chunk(
     rig, fs = session.rig, settings.fit
     arrays = MeshArrays.from_mesh(mesh)
     cams = rig.stacked(VIEWS)
-    preps = [prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
-                           settings.tips) for s in stems]
+    problems = problems or {}
+    preps = [FramePrep(s, reason=problems[s], label=session.digit) if s in problems else
+             prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh, settings.tips)
+             for s in stems]
     frames = frame_targets(preps, rig, session.hand, session.digit, arrays, fs, settings.init)
     out = fit_sequence(arrays, cams, frames, fs, lanes=run.lanes, run_length=settings.chunk + 2 * settings.context)
     ious, tip_proj = (np.asarray(x, np.float64) for x in measure_fits(out.pose, arrays, cams, frames.views,
@@ -228,8 +232,9 @@ def label_sessions(
                 source = source or MaskSource(s, segmenter)
                 lo, hi = max(0, start - settings.context), min(n, end + settings.context)
                 stems = s.stems[lo:hi]
-                rows, refined = label_chunk(s, stems, source.masks(stems), meshes[s.digit], settings,
-                                            slice(start - lo, end - lo), run)
+                masks, problems = source.masks(stems)
+                rows, refined = label_chunk(s, stems, masks, meshes[s.digit], settings, slice(start - lo, end - lo),
+                                            run, problems)
                 for row in rows:
                     for j, v in enumerate(VIEWS):
                         if row["frame"] in refined:
@@ -283,7 +288,7 @@ def frame_problem(
     """
     session = session if isinstance(session, Session) else open_session(session)
     mesh = mesh if mesh is not None else builtin(session.digit)
-    masks = masks if masks is not None else MaskSource(session).masks([stem])
+    masks = masks if masks is not None else MaskSource(session).masks([stem])[0]
     prep = prepare_frame(stem, {v: masks[v][stem] for v in VIEWS}, session.rig, session.hand, session.digit, mesh,
                          settings.tips)
     if prep.reason:

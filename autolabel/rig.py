@@ -33,7 +33,7 @@ from .errors import RigError
 from .io import atomic_write_bytes, read_json
 from .rasterizer import Camera
 
-__all__ = ["SCHEMA", "PhoneGeometry", "Rig", "RigError", "load_rig", "rig_from_json", "save_rig"]
+__all__ = ["SCHEMA", "PhoneGeometry", "Rig", "RigError", "check_rig", "load_rig", "rig_from_json", "save_rig"]
 
 SCHEMA = "autolabel.rig/2"
 _READABLE = ("autolabel.rig/1", SCHEMA)
@@ -180,6 +180,37 @@ class Rig:
                 entry["roi"] = np.asarray(roi, float).tolist()
             out[name] = entry
         return {"schema": SCHEMA, "views": out, **self.phone.to_json()}
+
+
+#: Each view's expected viewing direction in the phone frame, and the largest angle from it
+#: (deg): the top mirror, parallel to the screen, gives a camera looking down at it; the rear
+#: mirror above the top edge gives one looking down the length of the phone.
+_VIEW_DIRECTIONS = {"top": ((0.0, 0.0, -1.0), 45.0), "rear": ((0.0, -1.0, 0.0), 60.0)}
+
+
+def check_rig(rig: Rig, source: str = "rig.json") -> None:
+    """Refuse a rig whose views cannot be the two mirrors' (swapped views, a flipped axis).
+
+    The top view must look down at the screen, the rear view along the phone toward the
+    user (:data:`_VIEW_DIRECTIONS`); a rig with ``rear`` and ``top`` swapped fails both.
+
+    Raises
+    ------
+    RigError
+        naming the file, the view and the direction it looks in.
+    """
+    for view, (expected, max_deg) in _VIEW_DIRECTIONS.items():
+        if view not in rig.cameras:
+            continue
+        axis = np.asarray(rig[view].R, np.float64)[2]  # the optical axis in the phone frame
+        angle = float(np.degrees(np.arccos(np.clip(axis @ np.asarray(expected), -1.0, 1.0))))
+        if angle > max_deg:
+            others = [v for v in _VIEW_DIRECTIONS if v != view and v in rig.cameras]
+            swapped = any(np.degrees(np.arccos(np.clip(axis @ np.asarray(_VIEW_DIRECTIONS[o][0]), -1, 1)))
+                          <= _VIEW_DIRECTIONS[o][1] for o in others)
+            hint = f"; it looks like the {others[0]} view: are rear and top swapped?" if swapped else ""
+            raise RigError(f"{source}: views.{view} looks along {np.round(axis, 2).tolist()} in the phone frame, "
+                           f"{angle:.0f}° from the {view} mirror's {list(expected)} (at most {max_deg:.0f}°){hint}")
 
 
 def _matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:

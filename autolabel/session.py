@@ -7,17 +7,17 @@ has them, else the segmenter's.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .conventions import DIGITS, HANDS, VIEWS
-from .errors import MaskError, SessionError
+from .errors import ImageReadError, SessionError
 from .io import list_images, read_json, read_rgb
-from .preprocess import preprocess_session
-from .rig import Rig, load_rig
+from .preprocess import FrameError, preprocess_session
+from .rig import Rig, check_rig, load_rig
 from .segment import BackgroundSkinSegmenter, load_masks, run_segmenter
 
 __all__ = ["MaskSource", "Session", "SessionError", "open_session"]
@@ -33,10 +33,12 @@ class Session:
     name : its name, the dataset's ``session`` column.
     rig : its cameras and phone (``rig.json``).
     hand, digit : whose finger (``session.json`` or the caller).
-    stems : the frames, in time order.
+    stems : every frame, in time order (those of ``bad_frames`` included).
     fps : frames per second (``session.json``, default 30).
     no_finger_frames : frames the session names as showing no finger (background frames).
     has_masks : whether the session has external masks (``masks/`` or ``masks.npz``).
+    bad_frames : frames that cannot be used, with the reason (a raw frame that could not be
+        read or has another size): they get a rejected row, not a fit.
     """
 
     path: Path
@@ -48,28 +50,32 @@ class Session:
     fps: float = 30.0
     no_finger_frames: tuple[str, ...] = ()
     has_masks: bool = False
+    bad_frames: Mapping[str, str] = field(default_factory=dict)
 
 
 def open_session(path, hand: str | None = None, digit: str | None = None, preprocess: bool = True) -> Session:
-    """Validate a session folder; preprocess raw ``frames/`` into ``views/`` when needed.
+    """Validate a session folder; cut raw ``frames/`` into ``views/``, completing what is missing.
 
     Parameters
     ----------
     path : the session folder.
     hand, digit : override ``session.json``.
-    preprocess : run :func:`~autolabel.preprocess.preprocess_session` on raw ``frames/``
-        when the session has no ``views/`` yet.
+    preprocess : run :func:`~autolabel.preprocess.preprocess_session` on raw ``frames/``. It
+        skips the frames whose views are already written, so an interrupted preprocessing
+        is completed here, and frames it cannot use become :attr:`Session.bad_frames`.
 
     Raises
     ------
     SessionError, RigError
-        naming the file: missing or malformed ``rig.json``/``session.json``, no frames,
-        stems that differ between the views.
+        naming the file: missing or malformed ``rig.json``/``session.json``, a rig whose views
+        cannot be the two mirrors', no frames, views that belong to no raw frame, masks for
+        one view only. A frame with a view missing is a bad frame, not an error.
     """
     path = Path(path)
     if not path.is_dir():
         raise SessionError(f"{path}: session folder not found")
     rig = load_rig(path / "rig.json")
+    check_rig(rig, str(path / "rig.json"))
     meta = _session_json(path / "session.json")
     hand = hand or meta.get("hand")
     digit = digit or meta.get("digit")
@@ -78,26 +84,41 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     if digit not in DIGITS:
         raise SessionError(
             f"{path}: digit must be 'thumb' or 'index' (give --digit or session.json 'digit'), got {digit!r}")
-    views_dir = path / "views"
-    if preprocess and (path / "frames").is_dir() and not all((views_dir / v).is_dir() for v in VIEWS):
-        preprocess_session(path, rig)
+    views_dir, frames_dir = path / "views", path / "frames"
+    bad: dict[str, str] = {}
+    if preprocess and frames_dir.exists():
+        failures: list[FrameError] = []
+        preprocess_session(path, rig, on_error=failures.append)
+        bad = {f.stem: str(f) for f in failures if f.stem is not None}
     stems = {}
     for v in VIEWS:
         folder = views_dir / v
         if not folder.is_dir():
             raise SessionError(f"{folder}: missing view folder (a session needs frames/ or views/rear and views/top)")
-        stems[v] = tuple(list_images(folder))
-    if stems["rear"] != stems["top"]:
-        only_r = sorted(set(stems["rear"]) - set(stems["top"]))[:5]
-        only_t = sorted(set(stems["top"]) - set(stems["rear"]))[:5]
-        raise SessionError(
-            f"{views_dir}: frame stems differ between views (only in rear: {only_r}, only in top: {only_t})")
-    if not stems["rear"]:
+        stems[v] = set(list_images(folder))
+    seen = set.union(*stems.values())
+    for v in VIEWS:  # a frame with a view missing is one bad frame, not a bad session
+        for s in seen - stems[v]:
+            bad.setdefault(s, f"{views_dir / v / s}.png: view missing")
+    if frames_dir.is_dir():
+        raw = list_images(frames_dir)
+        stray = sorted(seen - set(raw))
+        if raw and stray:
+            raise SessionError(f"{views_dir}: views {stray[:5]} belong to no frame of {frames_dir} (views of another "
+                               "capture?): remove views/ to cut them again from the frames")
+    all_stems = tuple(sorted(seen | set(bad)))
+    if not all_stems:
         raise SessionError(f"{views_dir}: the session has no frames")
-    has_masks = (path / "masks.npz").is_file() or all((path / "masks" / v).is_dir() for v in VIEWS)
+    has_masks = (path / "masks.npz").is_file() or (path / "masks").is_dir()
+    if (path / "masks").is_dir():
+        present = [v for v in VIEWS if (path / "masks" / v).is_dir()]
+        if len(present) != len(VIEWS):
+            missing = [v for v in VIEWS if v not in present]
+            raise SessionError(f"{path / 'masks'}: has {present or 'no view folders'} but not {missing}: give every "
+                               "view's masks, or remove masks/ to use a segmenter")
     return Session(
-        path.absolute(), path.name, rig, hand, digit, stems["rear"], meta.get("fps", 30.0),
-        tuple(meta.get("no_finger_frames", ())), has_masks,
+        path.absolute(), path.name, rig, hand, digit, all_stems, meta.get("fps", 30.0),
+        tuple(meta.get("no_finger_frames", ())), has_masks, bad,
     )
 
 
@@ -125,6 +146,10 @@ def _session_json(path: Path) -> dict:
 class MaskSource:
     """Masks of a session by stem: external masks when the session has them, else a segmenter's.
 
+    Every frame's view images are read (the segmenter needs them, the dataset's exports and
+    report will), so a view or mask file that cannot be used is found here and costs only its
+    frame: :meth:`masks` reports it as a problem instead of raising.
+
     Parameters
     ----------
     session : the session.
@@ -144,23 +169,56 @@ class MaskSource:
                 for v in VIEWS:
                     every = session.stems[: step * seg.max_background_frames : step]
                     names = list(session.no_finger_frames) or list(every)
-                    imgs = np.stack([read_rgb(session.path / "views" / v / f"{s}.png") for s in names])
-                    frames = list(range(len(names))) if session.no_finger_frames else None
+                    images, _ = self._views(v, names)
+                    if not images:
+                        raise SessionError(f"{session.path / 'views' / v}: none of the frames {names[:5]} can be read "
+                                           "to fit the background model")
+                    imgs = np.stack(list(images.values()))
+                    frames = list(range(len(imgs))) if session.no_finger_frames else None
                     seg = seg.fit(imgs, v, frames=frames)
             self.segmenter = seg
 
-    def masks(self, stems: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
-        """``{view: {stem: (H, W) bool}}``; a stem without a mask file gets an empty mask."""
-        out = {}
+    def _views(self, view: str, stems: Sequence[str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+        """Read the view images of ``stems`` that exist and have the rig's size; say why the others cannot be used."""
+        w, h = self.session.rig[view].image_size
+        images, problems = {}, {}
+        for s in stems:
+            if s in self.session.bad_frames:
+                problems[s] = self.session.bad_frames[s]
+                continue
+            path = self.session.path / "views" / view / f"{s}.png"
+            try:
+                image = read_rgb(path)
+            except ImageReadError as e:
+                problems[s] = str(e)
+                continue
+            if image.shape[:2] != (h, w):
+                problems[s] = f"{path}: view is {image.shape[1]}×{image.shape[0]}, rig.json says {w}×{h}"
+                continue
+            images[s] = image
+        return images, problems
+
+    def masks(self, stems: Sequence[str]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str]]:
+        """Masks of ``stems`` and the frames that cannot be used.
+
+        Returns
+        -------
+        (masks, problems) : ``{view: {stem: (H, W) bool}}`` (a frame without a mask file gets an
+            empty mask), and ``{stem: reason}`` for frames whose view or mask file cannot be used
+            (their masks are empty).
+        """
+        out, problems = {}, {}
         for v in VIEWS:
             w, h = self.session.rig[v].image_size
+            images, bad = self._views(v, stems)
+            problems.update(bad)
             if self.segmenter is None:
-                got = load_masks(self.session.path, v, list(stems), (w, h))
+                got = load_masks(self.session.path, v, list(images), (w, h), problems)
             else:
-                imgs = np.stack([read_rgb(self.session.path / "views" / v / f"{s}.png") for s in stems])
-                if imgs.shape[1:3] != (h, w):
-                    raise MaskError(f"{self.session.path / 'views' / v}: views are {imgs.shape[2]}×{imgs.shape[1]}, "
-                                    f"rig says {w}×{h}")
-                got = dict(zip(stems, run_segmenter(self.segmenter, imgs, v), strict=True))
+                good = list(images)
+                got = {}
+                if good:
+                    got = dict(zip(good, run_segmenter(self.segmenter, np.stack([images[s] for s in good]), v),
+                                   strict=True))
             out[v] = {s: np.asarray(got.get(s, np.zeros((h, w), bool)), bool) for s in stems}
-        return out
+        return out, problems

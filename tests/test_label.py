@@ -23,7 +23,7 @@ import autolabel
 from autolabel import synth
 from autolabel.conventions import VIEWS
 from autolabel.datasets import DatasetError, load, metadata, read_table
-from autolabel.errors import MaskError, RigError, SessionError
+from autolabel.errors import RigError, SessionError
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.meshes import builtin
 from autolabel.preprocess import roi_is_mirrored, view_homography
@@ -227,11 +227,11 @@ def _compose_frame(views: dict[str, np.ndarray], rois: dict[str, list]) -> np.nd
     return frame
 
 
-def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
-    truth = synth.make_session(tmp_path / "raw", "right", "index", "tap", 4, rgb=True, no_finger_frames=0)
+def _raw_session(tmp_path, n=4, masks=True):
+    """A synthetic session whose views are composed into raw frames (frames/, ROIs in rig.json)."""
+    truth = synth.make_session(tmp_path / "raw", "right", "index", "tap", n, rgb=True, no_finger_frames=0)
     s = truth.path
     rois = {"rear": ROI_REAR, "top": ROI_TOP}
-    assert roi_is_mirrored(np.array(ROI_TOP)) and not roi_is_mirrored(np.array(ROI_REAR))
     rig = json.loads((s / "rig.json").read_text())
     for v in VIEWS:
         rig["views"][v]["roi"] = rois[v]
@@ -244,6 +244,15 @@ def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
         frame = cv2.cvtColor(_compose_frame(views, rois), cv2.COLOR_RGB2BGR)
         assert cv2.imwrite(str(s / "frames" / f"{stem}.png"), frame)
     shutil.rmtree(s / "views")
+    if not masks:
+        shutil.rmtree(s / "masks")
+    return truth, originals
+
+
+def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
+    assert roi_is_mirrored(np.array(ROI_TOP)) and not roi_is_mirrored(np.array(ROI_REAR))
+    truth, originals = _raw_session(tmp_path)
+    s = truth.path
 
     out = tmp_path / "raw.parquet"
     rep = label_sessions([s], out, SETTINGS, progress=False)
@@ -264,6 +273,43 @@ def test_raw_frames_are_preprocessed_and_labelled(tmp_path):
     assert d["accepted"].all()
     idx = _rel_error_rows(d, truth)
     assert np.median(np.linalg.norm(d["tip"] - truth.tip[idx], axis=1)) < 1.0
+
+
+def test_interrupted_preprocessing_is_completed_and_bad_frames_get_rows(tmp_path):
+    truth, _ = _raw_session(tmp_path, n=5)
+    s = truth.path
+    open_session(s)  # preprocesses every frame
+    # As a kill leaves it: one frame with its rear view only, one with no view at all.
+    (s / "views" / "top" / "000001.png").unlink()
+    for v in VIEWS:
+        (s / "views" / v / "000002.png").unlink()
+    # And two raw frames that cannot be used: empty, and of another size.
+    (s / "frames" / "000003.png").write_bytes(b"")
+    frame = cv2.imread(str(s / "frames" / "000004.png"))
+    assert cv2.imwrite(str(s / "frames" / "000004.png"), cv2.resize(frame, (frame.shape[1] // 2, frame.shape[0] // 2)))
+    for v in VIEWS:  # their views from before are gone too, as they would be for new frames
+        for stem in ("000003", "000004"):
+            (s / "views" / v / f"{stem}.png").unlink()
+    d = load(_label(s, tmp_path).out)
+    assert list(d["frame"]) == list(truth.stems)  # every frame has a row
+    for v in VIEWS:  # the interrupted frames were completed
+        assert (s / "views" / v / "000001.png").is_file() and (s / "views" / v / "000002.png").is_file()
+    reason = dict(zip(d["frame"], d["reason"], strict=True))
+    assert str(s / "frames" / "000003.png") in reason["000003"] and "unreadable" in reason["000003"]
+    assert "000004" in reason["000004"] and "the session's frames are" in reason["000004"]
+    assert not d["accepted"][3:].any()
+    assert np.isfinite(d["loss"][:3]).all()  # the completed frames were fitted
+
+
+def test_views_of_another_capture_are_refused(tmp_path):
+    truth, _ = _raw_session(tmp_path, n=3)
+    s = truth.path
+    open_session(s)
+    for v in VIEWS:
+        shutil.copy(s / "views" / v / "000000.png", s / "views" / v / "009999.png")
+    with pytest.raises(SessionError) as e:
+        open_session(s)
+    assert "009999" in str(e.value) and "another capture" in str(e.value)
 
 
 # ----------------------------------------------------------------------------- built-in segmenter
@@ -327,14 +373,6 @@ def test_rig_json_missing_a_view(small, tmp_path):
     assert str(small / "rig.json") in str(e.value) and "top" in str(e.value)
 
 
-def test_view_stems_must_match(small, tmp_path):
-    (small / "views" / "top" / "000002.png").unlink()
-    with pytest.raises(SessionError) as e:
-        _label(small, tmp_path)
-    msg = str(e.value)
-    assert str(small / "views") in msg and "000002" in msg
-
-
 def test_empty_session(tmp_path, small):
     empty = tmp_path / "empty"
     for v in VIEWS:
@@ -355,31 +393,52 @@ def test_unknown_hand_names_the_session(small, tmp_path):
     assert open_session(small, hand="right").hand == "right"
 
 
-def test_unreadable_mask(small, tmp_path):
-    bad = small / "masks" / "rear" / "000001.png"
-    bad.write_bytes(b"\x89PNG not really an image")
-    with pytest.raises(MaskError) as e:
-        _label(small, tmp_path)
-    assert str(bad) in str(e.value)
+def _garbage(path):
+    path.write_bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
 
 
-def test_unreadable_view_without_masks(small, tmp_path):
-    """The built-in segmenter reads the views: a corrupt one is an error naming it."""
-    shutil.rmtree(small / "masks")
-    bad = small / "views" / "top" / "000002.png"
-    bad.write_bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
-    with pytest.raises(ValueError) as e:
-        _label(small, tmp_path)
-    assert str(bad) in str(e.value) and "readable" in str(e.value)
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[:120])
 
 
-def test_mask_of_the_wrong_size(small, tmp_path):
-    bad = small / "masks" / "top" / "000003.png"
-    assert cv2.imwrite(str(bad), np.full((100, 200), 255, np.uint8))
-    with pytest.raises(MaskError) as e:
-        _label(small, tmp_path)
-    msg = str(e.value)
-    assert str(bad) in msg and "200×100" in msg and "256×256" in msg
+def _resize(path):
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert cv2.imwrite(str(path), cv2.resize(img, (200, 100), interpolation=cv2.INTER_NEAREST))
+
+
+BAD_FILES = {  # case: (file, how it is broken, frame, fragments of its reason)
+    "mask unreadable": ("masks/rear/000001.png", _garbage, "000001", ["not a readable image"]),
+    "mask of another size": ("masks/top/000003.png", _resize, "000003", ["200×100", "256×256"]),
+    "view missing": ("views/top/000002.png", Path.unlink, "000002", ["view missing"]),
+    "view truncated, with masks": ("views/rear/000001.png", _truncate, "000001", ["not a readable image"]),
+    "view of another size": ("views/rear/000002.png", _resize, "000002", ["200×100", "256×256"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_one_bad_file_costs_its_frame_only(small, tmp_path, case):
+    rel, breaks, frame, fragments = BAD_FILES[case]
+    breaks(small / rel)
+    rep = _label(small, tmp_path)
+    d = load(rep.out)
+    assert list(d["frame"]) == ["000000", "000001", "000002", "000003"]  # every frame has a row
+    i = list(d["frame"]).index(frame)
+    assert not d["accepted"][i] and str(small / rel) in d["reason"][i], d["reason"][i]
+    assert all(f in d["reason"][i] for f in fragments), d["reason"][i]
+    others = [k for k in range(4) if k != i]
+    assert np.isfinite(d["loss"][others]).sum() >= 2, list(d["reason"])  # the rest is still fitted
+
+
+def test_an_unreadable_view_costs_its_frame_with_the_segmenter(tmp_path):
+    truth = synth.make_session(tmp_path / "seg", "right", "index", "tap", 4, rgb=True, no_finger_frames=2)
+    shutil.rmtree(truth.path / "masks")
+    bad = truth.path / "views" / "top" / f"{truth.stems[3]}.png"
+    _garbage(bad)
+    d = load(_label(truth.path, tmp_path).out)
+    assert list(d["frame"]) == list(truth.stems)
+    i = list(d["frame"]).index(truth.stems[3])
+    assert not d["accepted"][i] and str(bad) in d["reason"][i] and "not a readable image" in d["reason"][i]
+    assert np.isfinite(d["loss"]).sum() >= 2, list(d["reason"])  # the other finger frames are fitted
 
 
 def test_a_displaced_frame_is_rejected_and_relabelled_from_its_neighbours(tmp_path):

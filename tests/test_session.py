@@ -35,3 +35,30 @@ def test_bad_session_json_names_the_file_and_field(session, content, fragment):
         open_session(session, hand="left", digit="thumb")
     assert str(session / "session.json") in str(e.value) and fragment in str(e.value)
     assert isinstance(e.value, AutolabelError)
+
+
+def test_swapped_views_in_the_rig_are_refused(session):
+    rig = json.loads((session / "rig.json").read_text())
+    rig["views"]["rear"], rig["views"]["top"] = rig["views"]["top"], rig["views"]["rear"]
+    (session / "rig.json").write_text(json.dumps(rig))
+    from autolabel.errors import RigError
+
+    with pytest.raises(RigError) as e:
+        open_session(session)
+    assert str(session / "rig.json") in str(e.value) and "swapped" in str(e.value)
+
+
+def test_masks_of_one_view_only_are_refused(session):
+    import shutil
+
+    shutil.rmtree(session / "masks" / "top")
+    with pytest.raises(SessionError) as e:
+        open_session(session)
+    assert str(session / "masks") in str(e.value) and "top" in str(e.value)
+
+
+def test_a_missing_view_is_a_bad_frame_not_a_bad_session(session):
+    (session / "views" / "top" / "000001.png").unlink()
+    s = open_session(session)
+    assert s.stems == ("000000", "000001", "000002")
+    assert "000001" in s.bad_frames and "view missing" in s.bad_frames["000001"]

@@ -34,6 +34,7 @@ def load_masks(
     view: str,
     stems: Sequence[str] | None = None,
     size: tuple[int, int] | None = None,
+    problems: dict[str, str] | None = None,
 ) -> dict[str, np.ndarray]:
     """External masks of one view, by frame stem.
 
@@ -48,6 +49,9 @@ def load_masks(
         from the result (a few hundred hand-drawn masks may cover part of a session).
     size : expected ``(w, h)`` of the view (its camera's ``image_size``); ``None`` skips
         the check.
+    problems : where given, a mask file that cannot be used (unreadable, the wrong size) is
+        left out of the result and its message stored here by stem, instead of raised: one
+        bad file then costs its frame, not the session.
 
     Returns
     -------
@@ -67,17 +71,23 @@ def load_masks(
     if npz.is_file():
         masks = _masks_from_npz(npz, view, want)
     else:
-        masks = _masks_from_folder(folder / view, want)
+        masks = _masks_from_folder(folder / view, want, problems)
     if size is not None:
         expected = (int(size[1]), int(size[0]))
-        for mask, where in masks.values():
+        for stem, (mask, where) in list(masks.items()):
             if mask.shape != expected:
-                raise MaskError(f"{where}: mask is {_fmt_size(mask.shape)}, expected "
-                                f"{_fmt_size(expected)} (w×h) for view {view!r}")
+                message = (f"{where}: mask is {_fmt_size(mask.shape)}, expected {_fmt_size(expected)} (w×h) "
+                           f"for view {view!r}")
+                if problems is None:
+                    raise MaskError(message)
+                problems[stem] = message
+                del masks[stem]
     return {stem: masks[stem][0] for stem in sorted(masks)}
 
 
-def _masks_from_folder(folder: Path, want: list[str] | None) -> dict[str, tuple[np.ndarray, str]]:
+def _masks_from_folder(
+    folder: Path, want: list[str] | None, problems: dict[str, str] | None = None
+) -> dict[str, tuple[np.ndarray, str]]:
     try:
         files = list_images(folder)
     except ImageReadError as e:
@@ -90,7 +100,9 @@ def _masks_from_folder(folder: Path, want: list[str] | None) -> dict[str, tuple[
         try:
             out[stem] = (read_mask(path), str(path))
         except ImageReadError as e:
-            raise MaskError(str(e)) from None
+            if problems is None:
+                raise MaskError(str(e)) from None
+            problems[stem] = str(e)
     return out
 
 
