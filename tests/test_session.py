@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from autolabel import synth
-from autolabel.errors import AutolabelError, SessionError
+from autolabel.errors import AutolabelError, RigError, SessionError
 from autolabel.session import open_session
 
 
@@ -41,16 +41,12 @@ def test_swapped_views_in_the_rig_are_refused(session):
     rig = json.loads((session / "rig.json").read_text())
     rig["views"]["rear"], rig["views"]["top"] = rig["views"]["top"], rig["views"]["rear"]
     (session / "rig.json").write_text(json.dumps(rig))
-    from autolabel.errors import RigError
-
     with pytest.raises(RigError) as e:
         open_session(session)
     assert str(session / "rig.json") in str(e.value) and "swapped" in str(e.value)
 
 
 def test_masks_of_one_view_only_are_refused(session):
-    import shutil
-
     shutil.rmtree(session / "masks" / "top")
     with pytest.raises(SessionError) as e:
         open_session(session)
