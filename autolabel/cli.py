@@ -140,6 +140,8 @@ def cmd_inspect(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``autolabel`` argument parser, one sub-command per ``cmd_*`` function."""
     p = argparse.ArgumentParser(prog="autolabel", description="3D fingertip labels from two-mirror phone footage.")
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an input error (also: environment AUTOLABEL_DEBUG=1)")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("label", help="label sessions into a dataset",
@@ -218,14 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``) and return the exit status."""
-    from .errors import AutolabelError
+    from .errors import AutolabelError, DatasetError
 
     args = build_parser().parse_args(argv)
     _enable_compilation_cache()
     try:
         return args.func(args)
     except (AutolabelError, OSError) as e:
-        print(f"autolabel {args.command}: error: {e}", file=sys.stderr)
+        if args.debug or os.environ.get("AUTOLABEL_DEBUG", "") not in ("", "0"):
+            raise
+        hint = ""
+        out = getattr(args, "out", None)
+        kept = out is not None and (Path(out) / "_manifest.json").is_file()
+        if args.command == "label" and kept and not isinstance(e, DatasetError):
+            hint = f" (the chunks finished so far are kept in {out}: fix the input and rerun with --resume)"
+        print(f"autolabel {args.command}: error: {e}{hint}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"autolabel {args.command}: interrupted; finished chunks are kept (rerun with --resume)", file=sys.stderr)

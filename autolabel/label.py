@@ -244,6 +244,7 @@ def label_sessions(
                 accepted += sum(bool(r["accepted"]) for r in rows)
                 if bar:
                     bar.update(end - start, f"{s.name}: {accepted}/{frames} accepted")
+        writer.finish()
     finally:
         writer.close()
     return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0)

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ from autolabel.datasets import (
     CLASS_NAMES,
     SCHEMA,
     DatasetError,
+    DatasetWarning,
     DatasetWriter,
     export_npz,
     export_parquet,
@@ -166,8 +168,10 @@ def test_killed_run_leaves_whole_chunks_and_resumes(tmp_path):
     leftovers = [p.name for p in root.iterdir() if p.name.startswith(".")]
     assert len(leftovers) == 1 and "000002" in leftovers[0]  # the half-written temporary file
 
-    # Readers see exactly the two finished chunks, ours and plain pyarrow alike.
-    assert sorted(load(root)["index"].tolist()) == list(range(8))
+    # Readers see exactly the two finished chunks, ours and plain pyarrow alike; ours say
+    # that the run did not finish.
+    with pytest.warns(DatasetWarning, match="has not finished"):
+        assert sorted(load(root)["index"].tolist()) == list(range(8))
     assert pq.read_table(root).num_rows == 8
 
     with pytest.raises(DatasetError, match=str(root)):
@@ -188,9 +192,48 @@ def test_killed_run_leaves_whole_chunks_and_resumes(tmp_path):
         for chunk in written:
             w.write_chunk("s01", chunk, _rows("s01", 4 * chunk, 4))
     assert written == [2, 3]
-    got = load(root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # finished now: no warning
+        got = load(root)
     assert got["index"].tolist() == list(range(16))  # every chunk once
-    assert len(json.loads((root / MANIFEST).read_text())["chunks"]) == 4
+    manifest = json.loads((root / MANIFEST).read_text())
+    assert len(manifest["chunks"]) == 4 and manifest["complete"]
+
+
+def test_resume_recomputes_a_truncated_part(tmp_path):
+    root = tmp_path / "D.parquet"
+    with DatasetWriter(root, META) as w:
+        for chunk in range(3):
+            w.write_chunk("s01", chunk, _rows("s01", 4 * chunk, 4))
+    part = root / part_name("s01", 1)
+    part.write_bytes(part.read_bytes()[:200])  # a disk that lost the file's end
+    with DatasetWriter(root, META, resume=True) as w:
+        assert w.done_chunks() == {("s01", 0), ("s01", 2)}
+        w.write_chunk("s01", 1, _rows("s01", 4, 4))
+    assert load(root)["index"].tolist() == list(range(12))
+
+
+def test_a_run_that_writes_nothing_leaves_nothing(tmp_path):
+    root = tmp_path / "D.parquet"
+    with pytest.raises(RuntimeError):
+        with DatasetWriter(root, META):
+            raise RuntimeError("an input error before the first chunk")
+    assert not root.exists()
+    # What a kill during the very first manifest write leaves: a folder of temporary files.
+    root.mkdir()
+    (root / "._manifest.json.tmp-host-123-abcdef12").write_text("{")
+    with DatasetWriter(root, META) as w:
+        w.write_chunk("s01", 0, _rows("s01", 0, 4))
+    assert load(root)["index"].tolist() == [0, 1, 2, 3]
+
+
+def test_a_folder_that_is_no_dataset_is_named(tmp_path):
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    with pytest.raises(DatasetError, match=f"{folder}: not an autolabel dataset"):
+        load(folder)
+    with pytest.raises(DatasetError, match="not an autolabel dataset"):
+        export_npz(folder, tmp_path / "out.npz")
 
 
 def test_refuses_non_empty_output_without_resume(tmp_path):
@@ -202,7 +245,7 @@ def test_refuses_non_empty_output_without_resume(tmp_path):
     with pytest.raises(DatasetError, match="not an autolabel dataset"):
         DatasetWriter(root, META, resume=True)
     mesh_changed = {**META, "mesh": {**META["mesh"], "sha1": "cd" * 20}}
-    DatasetWriter(tmp_path / "E.parquet", META).close()
+    DatasetWriter(tmp_path / "E.parquet", META).finish()
     with pytest.raises(DatasetError, match=r"metadata differs at mesh\.sha1"):
         DatasetWriter(tmp_path / "E.parquet", mesh_changed, resume=True)
 

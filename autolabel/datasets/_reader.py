@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -50,10 +51,42 @@ def _resolve(path: str | os.PathLike) -> Path:
     return path
 
 
+class DatasetWarning(UserWarning):
+    """A dataset that reads, but is not what a finished run writes (an interrupted run's)."""
+
+
 def part_files(path: str | os.PathLike) -> list[Path]:
-    """List the parquet files that make up ``path``: its parts if a directory, else itself."""
+    """List the parquet files that make up ``path``: its parts if a directory, else itself.
+
+    Raises
+    ------
+    DatasetError
+        for a directory that is not a dataset (no manifest and no part files).
+
+    Warns
+    -----
+    DatasetWarning
+        for a dataset whose run has not finished (interrupted, or stopped by an error):
+        its rows are whole, but frames are missing until it is resumed.
+    """
     path = _resolve(path)
-    return sorted(path.glob(PART_GLOB)) if path.is_dir() else [path]
+    if not path.is_dir():
+        return [path]
+    files = sorted(path.glob(PART_GLOB))
+    manifest = path / MANIFEST
+    if not manifest.is_file():
+        if not files:
+            raise DatasetError(f"{path}: not an autolabel dataset (no {MANIFEST} and no part files)")
+        return files
+    try:
+        complete = json.loads(manifest.read_text()).get("complete", True)
+    except (ValueError, AttributeError):
+        raise DatasetError(f"{manifest}: not a readable manifest") from None
+    if not complete:
+        warnings.warn(DatasetWarning(f"{path}: the run that writes this dataset has not finished (interrupted or "
+                                     "stopped by an error); resume it (autolabel label ... --resume) to complete it"),
+                      stacklevel=3)
+    return files
 
 
 def dataset_root(path: str | os.PathLike) -> Path:

@@ -19,8 +19,14 @@ Every file is written to a temporary name in the same directory, flushed to disk
 (``durable``) and renamed with ``os.replace`` (atomic on POSIX), so a killed process (even
 ``kill -9``) leaves only whole files. The manifest is rewritten the same way after each chunk. Resuming
 removes stale temporary files and parts missing from the manifest; a chunk is then either
-listed and complete, or absent and recomputed. Part names are a function of
+listed and complete, or absent and recomputed; a listed part that no longer reads back
+whole (a truncated file) is recomputed too. Part names are a function of
 ``(session, chunk)`` alone, so recomputing a chunk replaces its file: nothing is duplicated.
+
+The manifest says whether the run finished (``"complete"``): a run that stopped early, by a
+kill or an error, leaves a dataset that says it is incomplete, which readers warn about
+(:func:`~autolabel.datasets.load`), and that ``--resume`` completes. A run that fails before
+its first chunk leaves nothing.
 
 One writer per dataset: the manifest is not locked, so run the writer in one process and
 farm out only the computation.
@@ -32,6 +38,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -123,6 +130,18 @@ def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if canonical_json(old) == canonical_json(new) else [prefix or "<value>"]
 
 
+def _is_temporary(name: str) -> bool:
+    return name.startswith(".") and ".tmp-" in name
+
+
+def _reads_back(path: Path, rows: int) -> bool:
+    """Whether a part file is there, whole (its footer reads) and holds ``rows`` rows."""
+    try:
+        return path.is_file() and pq.read_metadata(path).num_rows == rows
+    except (OSError, ValueError):  # pyarrow's ArrowInvalid is a ValueError
+        return False
+
+
 class DatasetWriter:
     """Writes a dataset directory one finished chunk at a time (see the module docstring).
 
@@ -169,9 +188,15 @@ class DatasetWriter:
         self.fingerprint = settings_fingerprint(self.settings)
         self._metadata = encode_metadata(metadata)
         self._chunks: dict[tuple[str, int], dict[str, Any]] = {}
-        self._closed = False
+        self._closed = self._complete = False
+        self._created = not self.root.exists()
         if self.root.exists() and not self.root.is_dir():
             raise DatasetError(f"{self.root}: exists and is not a directory")
+        # A folder holding only temporary files is what a kill during the first manifest
+        # write leaves: nothing was written, so it is as good as empty.
+        if self.root.is_dir() and not any(not _is_temporary(p.name) for p in self.root.iterdir()):
+            for path in self.root.iterdir():
+                path.unlink()
         if self.root.is_dir() and any(self.root.iterdir()):
             if not resume:
                 raise DatasetError(
@@ -205,8 +230,8 @@ class DatasetWriter:
                 where = ", ".join(f"{key}.{d}" if d != "<value>" else key for d in diff)
                 raise DatasetError(f"{self.root}: cannot resume, metadata differs at {where}")
         for entry in manifest.get("chunks", []):
-            # A listed part that has gone missing is recomputed rather than trusted.
-            if (self.root / entry["file"]).is_file():
+            # A listed part that has gone missing or no longer reads back whole is recomputed.
+            if _reads_back(self.root / entry["file"], int(entry.get("rows", -1))):
                 self._chunks[(entry["session"], int(entry["chunk"]))] = entry
         self._remove_leftovers()
 
@@ -235,6 +260,7 @@ class DatasetWriter:
             "settings_fingerprint": self.fingerprint,
             "settings": self.settings,
             "metadata": self._metadata,
+            "complete": self._complete,
             "chunks": chunks,
         }
         atomic_write_bytes(self.root / MANIFEST, json.dumps(manifest, indent=1).encode(), self.durable)
@@ -341,15 +367,32 @@ class DatasetWriter:
         self._unsynced_masks.append(path)
         return rel
 
+    def finish(self) -> None:
+        """Mark the dataset complete (every chunk of the run written) and close the writer."""
+        self._complete = True
+        self.close()
+
     def close(self) -> None:
-        """Finish; the dataset on disk is already complete up to the last written chunk."""
-        if not self._closed:
-            self._sync_masks()
-            self._write_manifest()
-            self._closed = True
+        """Stop writing; what is on disk is complete up to the last written chunk.
+
+        Without :meth:`finish` the dataset says it is incomplete (resume it to complete
+        it); a writer that created the folder and wrote no chunk removes it again.
+        """
+        if self._closed:
+            return
+        self._sync_masks()
+        self._closed = True
+        if self._created and not self._chunks and not self._complete:
+            shutil.rmtree(self.root, ignore_errors=True)
+            return
+        self._write_manifest()
 
     def __enter__(self) -> DatasetWriter:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        # Leaving the block normally means every chunk was written; an exception leaves it incomplete.
+        if exc_type is None:
+            self.finish()
+        else:
+            self.close()
