@@ -99,7 +99,7 @@ class ViewTargets(eqx.Module):
     col_target, row_target : ``(S,)`` the mask's column (row) sums over the whole view
         height (width), summed over each sample's ``scale`` columns (rows).
     constant : ``()`` the part of ``L_sil + α L_dist`` that the window cannot change.
-    image_size : ``(W, H)`` of the view (static).
+    image_size : ``(2,)`` ``(W, H)`` of the view, px (an array, so views of different sizes stack).
     """
 
     mask: Float[Array, "S S"]
@@ -113,7 +113,7 @@ class ViewTargets(eqx.Module):
     col_target: Float[Array, " S"]
     row_target: Float[Array, " S"]
     constant: Float[Array, ""]
-    image_size: tuple[int, int] = eqx.field(static=True)
+    image_size: Float[Array, " 2"]
 
 
 def weight_map(
@@ -246,7 +246,7 @@ def prepare_view(
         col_target=jnp.asarray(col_t, jnp.float32),
         row_target=jnp.asarray(row_t, jnp.float32),
         constant=jnp.asarray(outside_sil + outside_dist, jnp.float32),
-        image_size=(W, H),
+        image_size=jnp.asarray([W, H], jnp.float32),
     )
 
 
@@ -265,7 +265,7 @@ def view_residuals(
 ) -> Float[Array, " R"]:
     """Residuals of one view: silhouette ``S²``, distribution ``2S``, tip ``2``."""
     s = target.scale
-    W, H = target.image_size
+    W, H = target.image_size[0], target.image_size[1]
     sil = (s * target.weight * target.care * (A - target.mask)).ravel()
     mass = s * s
     counted = target.care * A

@@ -158,11 +158,14 @@ class Rig:
         return self.cameras[view]
 
     def stacked(self, views: tuple[str, ...] = VIEWS) -> Camera:
-        """Stack the named cameras along a leading axis, for ``vmap`` over views."""
-        sizes = {self.cameras[v].image_size for v in views}
-        if len(sizes) != 1:
-            raise RigError(f"views {views} have different image sizes {sorted(sizes)}; cannot stack")
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *(self.cameras[v] for v in views))
+        """Stack the named cameras along a leading axis, for ``vmap`` over views.
+
+        Views may differ in size: projection does not use ``image_size``, so the stack carries
+        the first view's (each view's own size travels with its targets).
+        """
+        first = self.cameras[views[0]].image_size
+        cams = [Camera(c.K, c.dist, c.R, c.t, first) for c in (self.cameras[v] for v in views)]
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *cams)
 
     def to_json(self) -> dict:
         """Return the parsed ``rig.json`` of this rig (schema :data:`SCHEMA`)."""
