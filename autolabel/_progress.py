@@ -1,11 +1,12 @@
-"""A progress line for long batch work: frames done, frames/s and time left."""
+"""A progress line for long batch work (frames done, frames/s, time left), and stage timings."""
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 
-__all__ = ["Progress"]
+__all__ = ["Progress", "StageTimes"]
 
 
 class Progress:
@@ -47,3 +48,28 @@ class Progress:
             self.stream.write(line + "\n")
             self._last = elapsed
         self.stream.flush()
+
+
+class StageTimes:
+    """Wall-clock seconds spent in each named stage of a run, accumulated.
+
+    Examples
+    --------
+    >>> times = StageTimes()
+    >>> with times("tips"):
+    ...     pass
+    >>> list(times.seconds)
+    ['tips']
+    """
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        """Time the block as ``stage`` (added to what the stage took before)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0

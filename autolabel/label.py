@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,23 +27,25 @@ import numpy as np
 
 from . import __version__
 from . import settings as _settings
-from ._progress import Progress
+from ._progress import Progress, StageTimes
 from .conventions import VIEWS
 from .datasets import DatasetWriter, make_row, mesh_metadata
 from .errors import SessionError, SettingsError
-from .fit import FitSettings, FrameTargets, fit_sequence, result_name
+from .fit import FitSettings, FrameTargets, result_name
 from .init import InitSettings
 from .losses import FitProblem
 from .meshes import Mesh, MeshArrays, builtin
-from .quality import QualitySettings, judge_track, measure_fits
+from .quality import QualitySettings, judge_track
 from .rasterizer import Pose
 from .session import MaskSource, Session, open_session
 from .smooth import SmoothSettings, smooth_rotations
 from .targets import FramePrep, frame_targets, prepare_frame
 from .tips import TipSettings
+from .track import FittedFrames, SessionFits, fit_frames
 
 __all__ = [
-    "FrameProblem", "LabelReport", "LabelSettings", "RunSettings", "frame_problem", "label_chunk", "label_sessions",
+    "FrameProblem", "LabelReport", "LabelSettings", "RunSettings", "frame_problem", "judged_rows", "label_chunk",
+    "label_sessions",
 ]
 
 
@@ -110,11 +112,15 @@ def label_chunk(
 ) -> tuple[list[dict], dict]:
     """Rows for the frames ``stems[own]`` of consecutive ``stems``, and their refined masks.
 
+    A chunk fitted on its own, warm starts restarting every ``restart_every`` frames from
+    ``stems[0]`` (:func:`label_sessions` aligns them to the session instead); for labelling a
+    few frames by hand.
+
     Parameters
     ----------
     session : the session.
-    stems : consecutive frames, fitted as one track, on their own, and judged together; the
-        frames outside ``own`` are the chunk's context (:attr:`LabelSettings.context`).
+    stems : consecutive frames, fitted as one track and judged together; the frames outside
+        ``own`` serve as neighbours only.
     masks : ``{view: {stem: (H, W) bool}}`` (:meth:`autolabel.session.MaskSource.masks`).
     mesh : the phalanx.
     settings, run : what decides the labels, and how the run executes.
@@ -125,45 +131,47 @@ def label_chunk(
     -------
     (rows, refined) : :func:`autolabel.datasets.make_row` rows, and ``{stem: [mask per view]}``.
     """
-    rig, fs = session.rig, settings.fit
-    arrays = MeshArrays.from_mesh(mesh)
-    cams = rig.stacked(VIEWS)
-    problems = problems or {}
-    preps = [FramePrep(s, reason=problems[s], label=session.digit) if s in problems else
-             prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh, settings.tips)
-             for s in stems]
-    frames = frame_targets(preps, rig, session.hand, session.digit, arrays, fs, settings.init)
-    out = fit_sequence(arrays, cams, frames, fs, lanes=run.lanes, run_length=settings.chunk + 2 * settings.context)
-    ious, tip_proj = (np.asarray(x, np.float64) for x in measure_fits(out.pose, arrays, cams, frames.views,
-                                                                        fs.silhouette))
-    R = np.asarray(out.pose.rotation, np.float64)
-    tip_mm = np.asarray(mesh.tip, np.float64)
-    tip3d = R @ tip_mm + np.asarray(out.pose.translation, np.float64)
-    loss, usable, codes = np.asarray(out.loss), np.asarray(out.usable), np.asarray(out.result)
-    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(tip3d), axis=1) & np.isfinite(loss)
-    failures = ["" if usable[i] else result_name(codes[i]) for i in range(len(preps))]
-    tip_err = np.linalg.norm(tip_proj - np.stack([p.tips for p in preps]), axis=-1)
-    verdict = judge_track(tip3d, fitted, failures, ious, tip_err, settings.quality, settings.smooth, session.fps)
+    track = fit_frames(session, stems, masks, mesh, settings, problems, run.lanes)
+    first = session.stems.index(stems[0])
+    return judged_rows(session, track, first, mesh, settings, own)
+
+
+def judged_rows(
+    session: Session, track: FittedFrames, first: int, mesh: Mesh, settings: LabelSettings, own: slice,
+) -> tuple[list[dict], dict]:
+    """Judge a fitted track (:func:`autolabel.quality.judge_track`) and make the rows of ``track[own]``.
+
+    ``first`` is the session index of the track's first frame. Returns ``(rows, refined)`` as
+    :func:`label_chunk` does.
+    """
+    preps = track.preps
+    tips_2d = np.stack([p.tips for p in preps])
+    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
+    failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
+    tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
+    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
+                          session.fps)
+    R = track.rotation
     R_out = smooth_rotations(R, verdict.smoothed, verdict.half_window, settings.smooth.order, fill=True)
     R_out = np.where(fitted[:, None, None], R_out, R)
-    t_out = verdict.tips - R_out @ tip_mm
+    t_out = verdict.tips - R_out @ np.asarray(mesh.tip, np.float64)
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
         base: dict[str, Any] = dict(
-            session=session.name, frame=p.stem, index=session.stems.index(p.stem), hand=session.hand,
-            digit=session.digit, label=p.label or session.digit, session_path=str(session.path))
+            session=session.name, frame=p.stem, index=first + i, hand=session.hand, digit=session.digit,
+            label=p.label or session.digit, session_path=str(session.path))
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))
             continue
         reasons = verdict.reasons[i] if fitted[i] else ["solver: non-finite pose"]
         rows.append(make_row(
-            **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=verdict.tips[i], tip_fit=tip3d[i],
-            tip_2d_rear=p.tips[0], tip_2d_top=p.tips[1], iou_rear=ious[i, 0], iou_top=ious[i, 1],
-            loss=float(loss[i]), steps=int(out.steps[i]), tip_error_2d_rear=float(tip_err[i, 0]),
+            **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=verdict.tips[i], tip_fit=track.tip[i],
+            tip_2d_rear=p.tips[0], tip_2d_top=p.tips[1], iou_rear=track.iou[i, 0], iou_top=track.iou[i, 1],
+            loss=float(track.loss[i]), steps=int(track.steps[i]), tip_error_2d_rear=float(tip_err[i, 0]),
             tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(verdict.accepted[i]), reason="; ".join(reasons),
-            result=result_name(codes[i]),
+            result=result_name(track.result[i]),
         ))
     refined = {p.stem: p.refined for p in preps[own] if p.refined}
     return rows, refined
@@ -175,13 +183,25 @@ def _finite_or_none(x):
 
 @dataclass(frozen=True)
 class LabelReport:
-    """What a labelling run did: the dataset, frames labelled (accepted), chunks resumed, seconds."""
+    """What a labelling run did.
+
+    Attributes
+    ----------
+    out : the dataset.
+    frames, accepted : rows written by this run, and how many of them are accepted.
+    skipped_chunks : chunks an earlier run had finished.
+    seconds : the run's wall-clock time.
+    stage_seconds : where that time went: ``open`` (sessions, preprocessing), ``masks``
+        (reading views and masks, segmenting), ``tips``, ``targets`` (targets and starts),
+        ``fit``, ``measure``, ``judge`` and ``write``.
+    """
 
     out: Path
     frames: int
     accepted: int
     skipped_chunks: int
     seconds: float
+    stage_seconds: Mapping[str, float] = field(default_factory=dict)
 
 
 def label_sessions(
@@ -204,7 +224,9 @@ def label_sessions(
     run : how the run executes (:class:`RunSettings`; not stored, never blocks a resume).
     """
     t0 = time.perf_counter()
-    opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
+    times = StageTimes()
+    with times("open"):
+        opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
     names = [s.name for s in opened]
     if len(set(names)) != len(names):
         raise SessionError(f"two sessions share a folder name: {names}")
@@ -220,7 +242,7 @@ def label_sessions(
     accepted = frames = skipped = 0
     try:
         for s in opened:
-            source = None
+            fits = None
             n = len(s.stems)
             for c, start in enumerate(range(0, n, settings.chunk)):
                 end = min(start + settings.chunk, n)
@@ -229,17 +251,17 @@ def label_sessions(
                     if bar:
                         bar.skip(end - start)
                     continue
-                source = source or MaskSource(s, segmenter)
+                fits = fits or SessionFits(s, MaskSource(s, segmenter), meshes[s.digit], settings, run.lanes, times)
                 lo, hi = max(0, start - settings.context), min(n, end + settings.context)
-                stems = s.stems[lo:hi]
-                masks, problems = source.masks(stems)
-                rows, refined = label_chunk(s, stems, masks, meshes[s.digit], settings, slice(start - lo, end - lo),
-                                            run, problems)
-                for row in rows:
-                    for j, v in enumerate(VIEWS):
-                        if row["frame"] in refined:
-                            row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
-                writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
+                track = fits.frames(lo, hi)
+                with times("judge"):
+                    rows, refined = judged_rows(s, track, lo, meshes[s.digit], settings, slice(start - lo, end - lo))
+                with times("write"):
+                    for row in rows:
+                        for j, v in enumerate(VIEWS):
+                            if row["frame"] in refined:
+                                row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
+                    writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
                 frames += len(rows)
                 accepted += sum(bool(r["accepted"]) for r in rows)
                 if bar:
@@ -247,7 +269,7 @@ def label_sessions(
         writer.finish()
     finally:
         writer.close()
-    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0)
+    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0, dict(times.seconds))
 
 
 @dataclass

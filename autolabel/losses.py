@@ -24,6 +24,7 @@ samples by :func:`prepare_view`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -38,7 +39,7 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, project, soft_silhouette
 
 __all__ = ["FitProblem", "LossSettings", "ViewTargets", "choose_window", "matched_target", "prepare_view",
-           "view_residuals", "weight_map"]
+           "view_residuals", "view_target_arrays", "weight_map"]
 
 
 @dataclass(frozen=True)
@@ -166,7 +167,7 @@ def choose_window(mask: np.ndarray, window: int, fill: float = 0.75) -> tuple[np
     return first + (scale - 1) / 2.0, scale
 
 
-def prepare_view(
+def view_target_arrays(
     mask: np.ndarray,
     tip_uv,
     theta_px: float,
@@ -177,8 +178,12 @@ def prepare_view(
     scale: int | None = None,
     full_mask: np.ndarray | None = None,
     tip_on_vertex: bool = False,
-) -> ViewTargets:
-    """Targets of one view from its refined mask ``(H, W)`` and 2D tip (NumPy, outside jit).
+) -> dict[str, np.ndarray]:
+    """Targets of one view from its refined mask ``(H, W)`` and 2D tip, as NumPy arrays.
+
+    :func:`prepare_view` gives the same as :class:`ViewTargets`; a track's arrays are
+    stacked on the host and sent to the device in one transfer
+    (:func:`autolabel.targets.frame_targets`).
 
     The window is placed on the mask by :func:`choose_window` unless ``origin`` (integer)
     and ``scale`` are given. With ``settings.target == "matched"`` sample ``[i, j]`` is
@@ -234,20 +239,20 @@ def prepare_view(
     row_out = rowsum[pad:-pad].copy()
     row_out[max(oy, 0) : max(oy + n, 0)] = 0.0
     outside_dist = settings.alpha * (np.sum(col_out**2) / W + np.sum(row_out**2) / H)
-    return ViewTargets(
-        mask=jnp.asarray(sampled, jnp.float32),
-        weight=jnp.asarray(w, jnp.float32),
-        care=jnp.asarray(care, jnp.float32),
-        origin=jnp.asarray(origin, jnp.float32),
-        scale=jnp.asarray(float(s), jnp.float32),
-        tip=jnp.asarray(tip_uv if tip_ok else (0.0, 0.0), jnp.float32),
-        tip_valid=jnp.asarray(1.0 if tip_ok else 0.0, jnp.float32),
-        tip_on_vertex=jnp.asarray(1.0 if tip_ok and tip_on_vertex else 0.0, jnp.float32),
-        col_target=jnp.asarray(col_t, jnp.float32),
-        row_target=jnp.asarray(row_t, jnp.float32),
-        constant=jnp.asarray(outside_sil + outside_dist, jnp.float32),
-        image_size=jnp.asarray([W, H], jnp.float32),
+    f32 = np.float32
+    return dict(
+        mask=sampled.astype(f32), weight=w.astype(f32), care=care.astype(f32), origin=origin.astype(f32),
+        scale=np.asarray(s, f32), tip=np.asarray(tip_uv if tip_ok else (0.0, 0.0), f32),
+        tip_valid=np.asarray(tip_ok, f32), tip_on_vertex=np.asarray(tip_ok and tip_on_vertex, f32),
+        col_target=col_t.astype(f32), row_target=row_t.astype(f32),
+        constant=np.asarray(outside_sil + outside_dist, f32), image_size=np.asarray([W, H], f32),
     )
+
+
+@functools.wraps(view_target_arrays, assigned=("__module__", "__qualname__", "__type_params__"))
+def prepare_view(*args, **kwargs) -> ViewTargets:
+    """Targets of one view as :class:`ViewTargets` (device arrays); arguments as :func:`view_target_arrays`."""
+    return ViewTargets(**jax.device_put(view_target_arrays(*args, **kwargs)))
 
 
 def render_view(

@@ -19,8 +19,10 @@ neighbours' polynomial predicts.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -48,12 +50,20 @@ class SmoothSettings:
 
 def _weights(offsets: np.ndarray, order: int) -> np.ndarray | None:
     """Weights ``w`` with ``Σ w_j y_j`` the value at offset 0 of the least-squares polynomial."""
+    return _weights_of(tuple(int(o) for o in offsets), order)
+
+
+@functools.lru_cache(maxsize=4096)
+def _weights_of(offsets: tuple[int, ...], order: int) -> np.ndarray | None:
+    # A track has few distinct neighbourhoods (whole windows, gaps, ends): each solved once.
     deg = min(order, len(offsets) - 2)
     if deg < 0:
         return None
-    X = np.vander(offsets.astype(np.float64), deg + 1, increasing=True)
+    X = np.vander(np.asarray(offsets, np.float64), deg + 1, increasing=True)
     # First row of the pseudo-inverse: the fitted polynomial's constant term.
-    return np.linalg.pinv(X)[0]
+    w = np.linalg.pinv(X)[0]
+    w.flags.writeable = False  # shared by every caller
+    return w
 
 
 def smoother_rows(
@@ -160,6 +170,18 @@ def noise_gain(ok: np.ndarray, half_window: int, order: int = 2, fill: bool = Fa
     return out
 
 
+_so3_log = jax.jit(so3_log)
+_so3_exp = jax.jit(so3_exp)
+
+
+def _batched(fn, x: np.ndarray) -> np.ndarray:
+    """``fn`` of ``x (n, ...)`` with ``n`` padded to a power of two: a few compiled sizes, not one a call."""
+    n = len(x)
+    size = 1 << max(n - 1, 1).bit_length()
+    padded = np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])
+    return np.asarray(fn(jnp.asarray(padded, jnp.float32)), np.float64)[:n]
+
+
 def smooth_rotations(
     rotations: np.ndarray, ok: np.ndarray, half_window: int, order: int = 2, fill: bool = False
 ) -> np.ndarray:
@@ -174,12 +196,12 @@ def smooth_rotations(
         return out
     # Every (frame, neighbour) relative rotation through one batched log, one batched exp.
     rel = np.concatenate([np.einsum("ji,njk->nik", R[i], R[idx]) for i, (idx, _) in rows])
-    logs = np.asarray(so3_log(jnp.asarray(rel, jnp.float32)), np.float64)
+    logs = _batched(_so3_log, rel)
     means, k = [], 0
     for _, (idx, w) in rows:
         means.append(w @ logs[k : k + len(idx)])
         k += len(idx)
-    steps = np.asarray(so3_exp(jnp.asarray(np.stack(means), jnp.float32)), np.float64)
+    steps = _batched(_so3_exp, np.stack(means))
     for (i, _), step in zip(rows, steps, strict=True):
         out[i] = R[i] @ step
     return out

@@ -12,13 +12,14 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .conventions import VIEWS
-from .fit import FitSettings, FrameTargets, stack
+from .fit import FitSettings, FrameTargets
 from .init import InitSettings, default_axis, geometric_init
-from .losses import prepare_view
+from .losses import ViewTargets, view_target_arrays
 from .meshes import Mesh, MeshArrays
 from .rig import Rig
 from .segment import is_no_finger
@@ -106,11 +107,13 @@ def frame_targets(
         for j, v in enumerate(VIEWS):
             w, h = rig[v].image_size
             m = p.refined[j] if p.refined else np.zeros((h, w), bool)
-            per_view.append(prepare_view(
+            per_view.append(view_target_arrays(
                 m, p.tips[j] if not p.reason else None, float(p.theta[j]), sil.window, fit.loss, sil.sigma,
                 full_mask=p.full[j] if p.full else None, tip_on_vertex=bool(p.on_vertex[j])))
-        views.append(stack(per_view))
-    views = stack(views)
+        views.append(per_view)
+    # Stacked on the host and sent to the device in one transfer (not one small array a field).
+    views = ViewTargets(**jax.device_put({k: np.stack([[v[k] for v in per_view] for per_view in views])
+                                          for k in views[0][0]}))
     ok = np.array([not p.reason for p in preps])
     tips_uv = np.stack([p.tips for p in preps])
     axes_uv = np.stack([p.axes for p in preps])

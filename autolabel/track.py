@@ -1,0 +1,167 @@
+"""A session's frames fitted run by run: front end, targets, starts, fits and their measures.
+
+Warm starts run through ``TrackingSettings.restart_every`` consecutive frames and then
+start afresh (:func:`autolabel.fit.fit_sequence`). Here the runs are aligned to the
+session's frame index — run ``r`` holds frames ``[r R, (r + 1) R)`` — so a frame's fit
+depends on its run alone: never on where a chunk of the dataset starts, nor on whether the
+run was resumed. :class:`SessionFits` fits each run once, when a chunk first needs it,
+and keeps it while later chunks (whose context frames overlap it) still do. Every run is
+padded to ``R`` frames (and groups of ``lanes`` runs), so one session shape compiles once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from ._progress import StageTimes
+from .conventions import VIEWS
+from .fit import fit_sequence
+from .meshes import Mesh, MeshArrays
+from .quality import measure_fits
+from .session import MaskSource, Session
+from .targets import FramePrep, frame_targets, prepare_frame
+
+__all__ = ["FittedFrames", "SessionFits", "fit_frames"]
+
+
+@dataclass
+class FittedFrames:
+    """The front end's findings and the fits of consecutive frames ``(N,)``, as NumPy arrays.
+
+    Attributes
+    ----------
+    preps : what the front end found per frame (:class:`~autolabel.targets.FramePrep`).
+    rotation : ``(N, 3, 3)`` fitted rotations, mesh → phone.
+    tip : ``(N, 3)`` fitted tip vertex, phone frame (mm).
+    loss, steps, result, usable : per frame, as :class:`~autolabel.fit.FitOutput`.
+    iou, tip_uv : ``(N, V)`` the silhouettes' IoU with the targets, ``(N, V, 2)`` the
+        projected tips (:func:`autolabel.quality.measure_fits`).
+    """
+
+    preps: list[FramePrep]
+    rotation: np.ndarray
+    tip: np.ndarray
+    loss: np.ndarray
+    steps: np.ndarray
+    result: np.ndarray
+    usable: np.ndarray
+    iou: np.ndarray
+    tip_uv: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.preps)
+
+    def __getitem__(self, index: slice) -> FittedFrames:
+        """Select the frames ``index`` (a slice)."""
+        return FittedFrames(self.preps[index], *(getattr(self, f)[index] for f in _ARRAYS))
+
+    @staticmethod
+    def concat(parts: Sequence[FittedFrames]) -> FittedFrames:
+        """Join the frames of ``parts``, one after the other."""
+        preps = [p for part in parts for p in part.preps]
+        return FittedFrames(preps, *(np.concatenate([getattr(part, f) for part in parts]) for f in _ARRAYS))
+
+
+_ARRAYS = ("rotation", "tip", "loss", "steps", "result", "usable", "iou", "tip_uv")
+
+
+def _padding(n: int) -> list[FramePrep]:
+    return [FramePrep(f"padding-{k}", reason="padding") for k in range(n)]
+
+
+def fit_frames(
+    session: Session, stems: Sequence[str], masks: Mapping[str, Mapping[str, np.ndarray]], mesh: Mesh, settings,
+    problems: Mapping[str, str] | None = None, lanes: int = 1, run_length: int | None = None,
+    times: StageTimes | None = None,
+) -> FittedFrames:
+    """Front end, targets, starts, fits and measures of consecutive ``stems``, as one track.
+
+    Parameters
+    ----------
+    session, stems : the frames; warm starts restart every ``restart_every`` frames from
+        ``stems[0]``.
+    masks : ``{view: {stem: (H, W) bool}}``.
+    mesh : the phalanx.
+    settings : :class:`~autolabel.label.LabelSettings`.
+    problems : ``{stem: reason}`` for frames whose input cannot be used: not fitted.
+    lanes : runs solved side by side (execution only).
+    run_length : pad the frames to a whole number of runs of this length (default
+        ``restart_every``), so that calls of fewer frames reuse one compilation.
+    times : where the stages' seconds are added (``tips``, ``targets``, ``fit``, ``measure``).
+    """
+    times = times or StageTimes()
+    rig, fs, problems = session.rig, settings.fit, problems or {}
+    arrays = MeshArrays.from_mesh(mesh)
+    with times("tips"):
+        preps = [FramePrep(s, reason=problems[s], label=session.digit) if s in problems else
+                 prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
+                               settings.tips) for s in stems]
+    n = len(preps)
+    per_call = (run_length or fs.tracking.restart_every) * lanes
+    padded = preps + _padding(-n % per_call)
+    with times("targets"):
+        frames = frame_targets(padded, rig, session.hand, session.digit, arrays, fs, settings.init)
+    cams = rig.stacked(VIEWS)
+    with times("fit"):
+        out = jax.block_until_ready(fit_sequence(arrays, cams, frames, fs, lanes=lanes, run_length=run_length))
+    with times("measure"):
+        iou, tip_uv = measure_fits(out.pose, arrays, cams, frames.views, fs.silhouette)
+        R = np.asarray(out.pose.rotation, np.float64)
+        tip = R @ np.asarray(mesh.tip, np.float64) + np.asarray(out.pose.translation, np.float64)
+        got = FittedFrames(padded, R, tip, np.asarray(out.loss), np.asarray(out.steps), np.asarray(out.result),
+                           np.asarray(out.usable), np.asarray(iou, np.float64), np.asarray(tip_uv, np.float64))
+    return got[:n]
+
+
+class SessionFits:
+    """The fits of one session's frames, run by run, each run fitted once (module docstring).
+
+    Parameters
+    ----------
+    session : the session.
+    source : where its masks come from.
+    mesh : the phalanx.
+    settings : :class:`~autolabel.label.LabelSettings`.
+    lanes : runs solved side by side (execution only).
+    times : where the stages' seconds are added (``masks`` and :func:`fit_frames`' stages).
+    """
+
+    def __init__(self, session: Session, source: MaskSource, mesh: Mesh, settings, lanes: int = 1,
+                 times: StageTimes | None = None):
+        self.session, self.source, self.mesh, self.settings, self.lanes = session, source, mesh, settings, lanes
+        self.times = times or StageTimes()
+        self.run_length = settings.fit.tracking.restart_every
+        self._runs: dict[int, FittedFrames] = {}
+
+    def frames(self, lo: int, hi: int) -> FittedFrames:
+        """Return the fitted frames ``[lo, hi)`` of the session (fitting the runs that hold them, as needed)."""
+        R, n = self.run_length, len(self.session.stems)
+        wanted = range(lo // R, (hi - 1) // R + 1)
+        missing = [r for r in wanted if r not in self._runs]
+        for k in range(0, len(missing), self.lanes):
+            group = missing[k : k + self.lanes]
+            stems_of = {r: self.session.stems[r * R : min(n, (r + 1) * R)] for r in group}
+            with self.times("masks"):
+                stems = [s for r in group for s in stems_of[r]]
+                masks, problems = self.source.masks(stems)
+            self._runs.update(zip(group, self._fit_lanes(group, stems_of, masks, problems), strict=True))
+        for r in [r for r in self._runs if r < wanted[0]]:  # later chunks start later
+            del self._runs[r]
+        track = FittedFrames.concat([self._runs[r] for r in wanted])
+        return track[lo - wanted[0] * R : hi - wanted[0] * R]
+
+    def _fit_lanes(self, group, stems_of, masks, problems) -> list[FittedFrames]:
+        """Fit a group of runs in one call, each run in its own lane (runs padded to full length)."""
+        R = self.run_length
+        stems, sizes = [], []
+        for r in group:
+            stems += list(stems_of[r]) + [f"padding-{r}-{k}" for k in range(R - len(stems_of[r]))]
+            sizes.append(len(stems_of[r]))
+        problems = {**problems, **{s: "padding" for s in stems if s.startswith("padding-")}}
+        masks = {v: {**masks[v], **{s: None for s in stems if s.startswith("padding-")}} for v in masks}
+        got = fit_frames(self.session, stems, masks, self.mesh, self.settings, problems, self.lanes, R, self.times)
+        return [got[k * R : k * R + sizes[k]] for k in range(len(group))]

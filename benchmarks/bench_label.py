@@ -1,0 +1,105 @@
+"""End-to-end labelling speed: the CLI as a user runs it, and where its time goes (prints only).
+
+Sessions: synthetic right-index tap sessions with views and masks (``autolabel.synth``), a
+short and a long one. The end-to-end figure is the *marginal* rate of ``autolabel label``
+run as a subprocess: ``(n_long − n_short) / (t_long − t_short)``, so start-up, the JAX
+import and compilation cancel (the compilation cache is warmed by one run first). With
+``--baseline DIR`` the same CLI of another checkout (e.g. ``git worktree add DIR <rev>``)
+is timed in the same run, on the same sessions.
+
+The per-stage table comes from :func:`autolabel.label.label_sessions` in this process
+(``LabelReport.stage_seconds``), on the long session after a warm-up on the short one:
+ms per frame in each stage.
+
+    python benchmarks/bench_label.py [--short 30] [--long 330] [--baseline DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+from autolabel import synth
+from autolabel.label import LabelSettings, RunSettings, label_sessions
+
+TARGET_FPS = 50.0
+
+
+def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, lanes: int) -> float:
+    """Wall-clock seconds of one ``autolabel label`` subprocess (its output removed first)."""
+    shutil.rmtree(out, ignore_errors=True)
+    env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), "AUTOLABEL_CACHE": str(cache)}
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    cmd = [sys.executable, "-m", "autolabel.cli", "label", str(session), "--out", str(out), "--quiet"]
+    if lanes != 1:
+        cmd += ["--lanes", str(lanes)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    return seconds
+
+
+def marginal(short: Path, long: Path, n_short: int, n_long: int, tmp: Path, pythonpath: str | None,
+             lanes: int = 1) -> tuple[float, float, float]:
+    cache = tmp / f"cache-{abs(hash(pythonpath))}"
+    cli_seconds(short, tmp / "warm.parquet", pythonpath, cache, lanes)  # compile once, into the cache
+    t_short = cli_seconds(short, tmp / "short.parquet", pythonpath, cache, lanes)
+    t_long = cli_seconds(long, tmp / "long.parquet", pythonpath, cache, lanes)
+    return (n_long - n_short) / (t_long - t_short), t_short, t_long
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--short", type=int, default=30, help="frames of the short session")
+    ap.add_argument("--long", type=int, default=330, help="frames of the long session")
+    ap.add_argument("--baseline", type=Path, help="another checkout whose CLI is timed too")
+    ap.add_argument("--lanes", type=int, default=1)
+    args = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_label_"))
+    t0 = time.perf_counter()
+    short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1).path
+    long = synth.make_session(tmp / "long", "right", "index", "tap", args.long, rgb=True, seed=2).path
+    print(f"jax {jax.__version__} on {jax.devices()[0]}; sessions of {args.short} and {args.long} frames "
+          f"(views + masks) made in {time.perf_counter() - t0:.0f} s")
+
+    rows = [("this checkout", None)]
+    if args.baseline:
+        rows.insert(0, (f"baseline {args.baseline}", str(args.baseline.resolve())))
+    rates = {}
+    for name, path in rows:
+        fps, ts, tl = marginal(short, long, args.short, args.long, tmp, path, args.lanes)
+        rates[name] = fps
+        print(f"{name:40s} marginal {fps:6.2f} frames/s  (short {ts:6.1f} s, long {tl:6.1f} s, end to end)")
+    if args.baseline:
+        base, new = rates[rows[0][0]], rates["this checkout"]
+        print(f"speed-up {new / base:.2f}×")
+
+    label_sessions([short], tmp / "api-warm.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))
+    rep = label_sessions([long], tmp / "api.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))
+    n = rep.frames
+    print(f"\nper stage, {n} frames in this process ({n / rep.seconds:.2f} frames/s overall):")
+    total = 0.0
+    for stage, seconds in sorted(rep.stage_seconds.items(), key=lambda kv: -kv[1]):
+        total += seconds
+        print(f"  {stage:10s} {1e3 * seconds / n:8.2f} ms/frame  {100 * seconds / rep.seconds:5.1f} %")
+    print(f"  {'(other)':10s} {1e3 * (rep.seconds - total) / n:8.2f} ms/frame")
+    fps = rates["this checkout"]
+    verdict = "met" if fps >= TARGET_FPS else "NOT met"
+    print(f"\nend to end {fps:.1f} frames/s against a target of {TARGET_FPS:.0f}: {verdict}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
