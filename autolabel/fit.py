@@ -38,7 +38,7 @@ import optimistix as optx
 from .errors import SettingsError
 from .losses import FitProblem, LossSettings, ViewTargets
 from .meshes import MeshArrays
-from .rasterizer import Camera, Pose, SilhouetteSettings
+from .rasterizer import Camera, Pose, SilhouetteSettings, so3_log
 
 __all__ = [
     "RESULT_NAMES", "FitOutput", "FitSettings", "FrameTargets", "SolverSettings", "StageSettings", "TrackingSettings",
@@ -115,6 +115,8 @@ class TrackingSettings:
     ----------
     restart_every : frames per warm-started run; the next run starts afresh from its first
         frame's geometric initialisation (a bad fit cannot carry over further).
+    predict : the orientation a warm start begins from: ``"previous"``, the previous frame's;
+        ``"velocity"``, that turned on at the rate it turned from the frame before.
     warm_margin : a frame starts from the previous frame's orientation (placed at its own
         triangulated tip) unless that start's loss exceeds this multiple of the geometric
         initialisation's: the initialisation always matches the 2D tips, so an equal-loss
@@ -127,6 +129,7 @@ class TrackingSettings:
     """
 
     restart_every: int = 16
+    predict: str = "previous"
     warm_margin: float = 1.5
     prior_per_rad2: float = 400.0
     prior_per_mm2: float = 0.05
@@ -134,6 +137,8 @@ class TrackingSettings:
     def __post_init__(self):
         if self.restart_every < 1:
             raise SettingsError(f"restart_every must be at least 1, got {self.restart_every}")
+        if self.predict not in ("previous", "velocity"):
+            raise SettingsError(f"predict must be 'previous' or 'velocity', got {self.predict!r}")
 
 
 @dataclass(frozen=True)
@@ -328,11 +333,16 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
     first_loss, final_loss = settings.stage_losses()[0], settings.stage_losses()[-1]
 
     def step(carry, frame: FrameTargets):
-        prev, prev_ok = carry
+        prev, prev_ok, before, before_ok = carry
         problem = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
-        # The previous frame's orientation, moved so that its tip sits where this frame's
-        # views put it (the geometric initialisation's tip).
-        tracked = Pose(prev.rotvec, frame.init.apply(mesh.tip) - prev.rotation @ mesh.tip)
+        # The previous frame's orientation (turned on at the rate it turned from the frame
+        # before, with settings.tracking.predict == "velocity"), moved so that its tip sits
+        # where this frame's views put it (the geometric initialisation's tip).
+        R = prev.rotation
+        if settings.tracking.predict == "velocity":
+            turning = prev_ok & before_ok
+            R = jnp.where(turning, R @ before.rotation.T @ R, R)
+        tracked = Pose(so3_log(R), frame.init.apply(mesh.tip) - R @ mesh.tip)
         warm = prev_ok & (problem.loss(tracked) <= settings.tracking.warm_margin * frame.init_loss)
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, frame.init)
 
@@ -345,11 +355,12 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
 
         pose, steps, result, loss = jax.lax.cond(frame.valid, run_solve, skip, None)
         ok = frame.valid & _usable(result) & jnp.isfinite(loss)
-        carry = (jax.tree.map(lambda a, b: jnp.where(ok, a, b), pose, prev), ok)
+        carry = (jax.tree.map(lambda a, b: jnp.where(ok, a, b), pose, prev), ok, prev, prev_ok)
         return carry, FitOutput(pose, loss, steps, result, warm, ok)
 
     first = jax.tree.map(lambda x: x[0], run.init)
-    _, out = jax.lax.scan(step, (first, jnp.zeros((), bool)), run)
+    no = jnp.zeros((), bool)
+    _, out = jax.lax.scan(step, (first, no, first, no), run)
     return out
 
 
