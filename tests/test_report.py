@@ -9,6 +9,7 @@ the truth's ``tip_2d`` (``cv2.projectPoints``).
 from __future__ import annotations
 
 import functools
+import json
 import re
 
 import cv2
@@ -27,6 +28,7 @@ from autolabel.report import (
     TIP_EST_RGB,
     TIP_PROJ_RGB,
     contact_sheet,
+    dataset_mesh,
     draw_fit_overlay,
     draw_phone,
     fit_figure,
@@ -186,7 +188,9 @@ def test_selection_and_worst_frames(dataset):
 
 
 def test_unknown_mesh_is_noted(tmp_path):
-    meta = dict(mesh_metadata(builtin("index")), name="scanned_index", sha1="0" * 40)
+    # A dataset written before meshes were stored in it: a name and a hash only.
+    meta = {k: v for k, v in mesh_metadata(builtin("index")).items() if k not in ("vertices", "faces")}
+    meta.update(name="scanned_index", sha1="0" * 40)
     path, _ = _write_dataset(tmp_path, meta)
     fits = load_fits(path)
     assert fits.meshes["index"] is None and "not built in" in fits.notes[0]
@@ -236,3 +240,18 @@ def test_the_phone_drawn_is_the_one_given():
     np.testing.assert_allclose(np.ravel(ax_xy.lines[0].get_xydata()), (12.0, -5.0))
     np.testing.assert_allclose(ax_yz.patches[0].get_bbox().bounds, (-150.0, -9.0, 150.0, 9.0))
     assert any(np.allclose(line.get_ydata(), 60.0) for line in ax_yz.lines)  # the top mirror
+
+
+def test_a_custom_mesh_is_rebuilt_from_the_dataset_itself(tmp_path):
+    # Not a built-in mesh: only the geometry stored in the dataset can draw its silhouettes.
+    odd = builtin("index").scaled(1.13)
+    odd = type(odd)(odd.vertices, odd.faces, odd.tip_index, odd.length_mm, "my_scan.ply")
+    entry = json.loads(json.dumps(mesh_metadata(odd)))  # as the metadata stores it
+    mesh, note = dataset_mesh(entry, "index")
+    assert note == "" and mesh is not None
+    np.testing.assert_array_equal(mesh.vertices, odd.vertices)
+    np.testing.assert_array_equal(mesh.faces, odd.faces)
+    assert mesh.tip_index == odd.tip_index
+    entry["vertices"][0][0] += 1.0
+    mesh, note = dataset_mesh(entry, "index")
+    assert mesh is None and "do not match their sha1" in note

@@ -309,15 +309,37 @@ def mesh_metadata(mesh) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``name``, ``tip_index``, ``length_mm``, ``n_vertices``, ``n_faces`` and ``sha1``
-        of the float32 vertex bytes (identifies the exact geometry the poses refer to).
+        ``name``, ``tip_index``, ``length_mm``, ``n_vertices``, ``n_faces``, ``sha1`` of the
+        float32 vertex bytes (identifies the exact geometry the poses refer to), and the
+        geometry itself: ``vertices`` (mm, mesh frame) and ``faces``, so that a dataset of a
+        custom or MANO mesh is self-contained (:func:`dataset_mesh_arrays`).
     """
     vertices = np.ascontiguousarray(np.asarray(mesh.vertices, np.float32))
+    faces = np.asarray(mesh.faces, np.int64)
     return {
         "name": str(mesh.name),
         "tip_index": int(mesh.tip_index),
         "length_mm": float(mesh.length_mm),
         "n_vertices": int(vertices.shape[0]),
-        "n_faces": int(np.asarray(mesh.faces).shape[0]),
+        "n_faces": int(faces.shape[0]),
         "sha1": hashlib.sha1(vertices.tobytes()).hexdigest(),
+        # float32 printed to 9 significant digits reads back to the same bits.
+        "vertices": [[float(f"{x:.9g}") for x in row] for row in vertices.tolist()],
+        "faces": faces.tolist(),
     }
+
+
+def dataset_mesh_arrays(entry: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """``(vertices (V, 3) float32, faces (F, 3) int32, tip_index)`` stored by :func:`mesh_metadata`.
+
+    None for an entry without the geometry (written before it was stored). Raises
+    :class:`DatasetError` when the stored vertices do not match the entry's ``sha1``.
+    """
+    if "vertices" not in entry or "faces" not in entry:
+        return None
+    vertices = np.asarray(entry["vertices"], np.float32).reshape(-1, 3)
+    faces = np.asarray(entry["faces"], np.int32).reshape(-1, 3)
+    sha = entry.get("sha1")
+    if sha and hashlib.sha1(np.ascontiguousarray(vertices).tobytes()).hexdigest() != sha:
+        raise DatasetError(f"mesh {entry.get('name')!r}: the stored vertices do not match their sha1")
+    return vertices, faces, int(entry["tip_index"])

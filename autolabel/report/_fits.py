@@ -21,6 +21,7 @@ import numpy as np
 from ..conventions import DIGITS, VIEWS
 from ..datasets import DatasetError, load, metadata
 from ..datasets._reader import dataset_root, read_mask, read_view_image, view_image_path
+from ..datasets._schema import dataset_mesh_arrays
 from ..geometry import depth_of, project_points
 from ..meshes import Mesh, builtin
 from ..rasterizer import Camera, SilhouetteSettings, render_silhouette
@@ -158,6 +159,13 @@ def dataset_mesh(mesh_meta: Mapping | None, digit: str) -> tuple[Mesh | None, st
     if not mesh_meta:
         return None, f"{digit}: the dataset names no mesh"
     name = str(mesh_meta.get("name", ""))
+    try:
+        stored = dataset_mesh_arrays(mesh_meta)
+    except DatasetError as e:
+        return None, f"{digit}: {e}"
+    if stored is not None:
+        vertices, faces, tip = stored
+        return Mesh(vertices, faces, tip, float(mesh_meta.get("length_mm", 0.0)), name), ""
     if name not in DIGITS:
         return None, f"{digit}: mesh {name!r} is not built in; pass mesh= to draw silhouettes"
     m = builtin(name)
