@@ -25,12 +25,12 @@ Examples
 from ..errors import DatasetError
 from ._export import export_npz, export_parquet
 from ._mixup import mixup, mixup_pairs
-from ._reader import DatasetWarning, iter_batches, label_to_class, load, metadata, read_table
+from ._reader import DatasetWarning, FrameDataset, iter_batches, label_to_class, load, metadata, read_table
 from ._schema import CLASS_NAMES, SCHEMA, make_row, mesh_metadata
 from ._writer import DatasetWriter
 
 __all__ = [
-    "CLASS_NAMES", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "export_npz", "export_parquet",
-    "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata", "metadata", "mixup", "mixup_pairs",
-    "read_table",
+    "CLASS_NAMES", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "FrameDataset", "export_npz",
+    "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata", "metadata", "mixup",
+    "mixup_pairs", "read_table",
 ]

@@ -412,3 +412,50 @@ def iter_batches(
             batch["has_mask"] = np.stack([v[2] for v in views])
         yield batch
 
+
+
+class FrameDataset:
+    """A dataset's rows as a map-style sequence of samples: ``len(d)``, ``d[i]``.
+
+    What PyTorch's ``DataLoader`` (with worker processes) and ``grain`` take as a data
+    source: NumPy only, nothing open between calls, so it pickles into workers cheaply. The
+    table is read once; view images and masks are read when a sample is asked for.
+
+    Parameters
+    ----------
+    path : dataset directory or parquet file.
+    accepted_only : keep only accepted rows (a trainer's default).
+    with_images : samples carry ``images (2, H, W, 3)`` uint8, ``masks (2, H, W)`` uint8 and
+        ``has_mask (2,)`` (views in :data:`~autolabel.conventions.VIEWS` order).
+    image_size : resize both views to ``S × S`` (and scale ``tip_2d`` to match).
+
+    Examples
+    --------
+    >>> frames = FrameDataset("out/DATASET.parquet")  # doctest: +SKIP
+    >>> sample = frames[0]; sample["tip"].shape, sample["images"].shape  # doctest: +SKIP
+    ((3,), (2, 256, 256, 3))
+    """
+
+    def __init__(self, path: str | os.PathLike, accepted_only: bool = True, with_images: bool = True,
+                 image_size: int | None = None):
+        self.path = Path(path)
+        self.arrays = load(path, accepted_only=accepted_only)
+        self.root = dataset_root(path)
+        self.with_images, self.image_size = with_images, image_size
+
+    def __len__(self) -> int:
+        return len(self.arrays["frame"])
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        """Sample ``i``: every column of row ``i``, and its images when asked for."""
+        n = len(self)
+        if not -n <= int(i) < n:
+            raise IndexError(f"sample {i} of a dataset of {n}")
+        i = int(i) % n
+        sample = {k: v[i] for k, v in self.arrays.items()}
+        if self.with_images:
+            images, masks, has, scale = next(load_views(self.arrays, self.root, None, self.image_size, i, i + 1))
+            sample.update(images=images, masks=masks, has_mask=has)
+            if self.image_size is not None:
+                sample["tip_2d"] = ((sample["tip_2d"] + 0.5) * scale - 0.5).astype(np.float32)
+        return sample
