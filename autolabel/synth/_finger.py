@@ -1,0 +1,146 @@
+"""The finger: a distal phalanx plus the proximal segments a segmenter sees, and its motion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from ..meshes import Mesh
+from ._rig import PHONE
+
+__all__ = ["FINGERS", "FPS", "FingerShape", "FingerState", "finger_parts", "pose_from_state", "trajectory"]
+
+#: Frames per second of every synthetic trajectory.
+FPS = 30
+
+
+@dataclass(frozen=True)
+class FingerShape:
+    """Segments proximal to the distal phalanx: lengths and radii in mm."""
+
+    lengths_mm: tuple[float, float]
+    radii_mm: tuple[float, float]
+
+
+FINGERS = {
+    "index": FingerShape((24.0, 40.0), (8.0, 9.0)),
+    "thumb": FingerShape((31.0, 40.0), (9.5, 11.0)),
+}
+
+
+def _segment_mesh(length: float, radius: float) -> trimesh.Trimesh:
+    """Build a capsule from the origin along −x, in the segment's own frame."""
+    cap = trimesh.creation.capsule(height=length, radius=radius, count=[12, 12])
+    cap.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    cap.apply_translation([-length / 2.0, 0.0, 0.0])
+    return cap
+
+
+def _bend(angle: float) -> np.ndarray:
+    """Rotation about the mesh z axis that folds −x toward the pad (−y)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
+
+
+def finger_parts(mesh: Mesh, digit: str, flexion: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pose the distal mesh and the two proximal segments, all in the distal mesh frame.
+
+    ``flexion`` (rad) bends each joint toward the pad. Returns ``[(vertices, faces), ...]``
+    with the distal phalanx first.
+    """
+    shape = FINGERS[digit]
+    parts = [(np.asarray(mesh.vertices, float), np.asarray(mesh.faces))]
+    origin, R = np.zeros(3), np.eye(3)
+    for length, radius in zip(shape.lengths_mm, shape.radii_mm, strict=True):
+        R = R @ _bend(flexion)
+        seg = _segment_mesh(length, radius)
+        parts.append((seg.vertices @ R.T + origin, np.asarray(seg.faces)))
+        origin = origin + R @ np.array([-length, 0.0, 0.0])
+    return parts
+
+
+@dataclass(frozen=True)
+class FingerState:
+    """One frame's pose: tip position (mm), axis direction, roll and flexion (rad)."""
+
+    tip: np.ndarray
+    axis: np.ndarray
+    roll: float
+    flexion: float
+
+
+def pose_from_state(mesh: Mesh, state: FingerState) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` mesh → phone for a finger whose tip vertex is at ``state.tip``."""
+    x = state.axis / np.linalg.norm(state.axis)
+    up = np.array([0.0, 0.0, 1.0])
+    y = up - (up @ x) * x
+    y /= np.linalg.norm(y)
+    z = np.cross(x, y)
+    c, s = np.cos(state.roll), np.sin(state.roll)
+    y, z = c * y + s * z, -s * y + c * z
+    R = np.stack([x, y, z], axis=1)
+    t = state.tip - R @ np.asarray(mesh.tip, float)
+    # Nothing goes through the screen: lift the whole finger until its lowest point is on it.
+    lowest = (mesh.vertices @ R.T + t)[:, 2].min()
+    if lowest < 0.0:
+        t = t + [0.0, 0.0, -lowest]
+    return R, t
+
+
+def _smooth(rng, n: int, scale: float, period_frames: float) -> np.ndarray:
+    """Draw a smooth random signal: a few sinusoids, amplitude ~``scale``."""
+    k = np.arange(n)
+    out = np.zeros(n)
+    for _ in range(3):
+        f = rng.uniform(0.5, 1.5) / period_frames
+        out += rng.normal() * np.sin(2 * np.pi * f * k + rng.uniform(0, 2 * np.pi))
+    return scale * out / np.sqrt(3)
+
+
+def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0) -> list[FingerState]:
+    """Fingertip states at 30 fps for tapping, hovering or dragging.
+
+    Thumbs reach in from their hand's side (a left thumb points to +x and up the screen);
+    index fingers come from below and point up the screen and down at it.
+    """
+    if hand not in ("left", "right") or digit not in ("thumb", "index"):
+        raise ValueError(f"hand must be left/right and digit thumb/index, got {hand}/{digit}")
+    rng = np.random.default_rng(seed)
+    k = np.arange(n_frames)
+    side = 1.0 if hand == "left" else -1.0
+    if digit == "thumb":
+        yaw0 = np.pi / 2 - side * np.radians(rng.uniform(40, 60))
+        pitch0, roll0 = np.radians(-15.0), side * np.radians(35.0)
+        x0 = -side * 6.0
+    else:
+        yaw0 = np.pi / 2 + side * np.radians(rng.uniform(0, 15))
+        pitch0, roll0 = np.radians(-45.0), 0.0
+        x0 = 0.0
+    # Tip positions over the screen.
+    cx = x0 + 12.0 * np.sin(2 * np.pi * k / rng.uniform(70, 110) + rng.uniform(0, 6))
+    cy = PHONE.screen_centre_mm[1] + 24.0 * np.sin(2 * np.pi * k / rng.uniform(90, 140) + rng.uniform(0, 6))
+    if motion == "tap":
+        phase = (k % 24) / 24.0
+        z = 4.0 + 16.0 * np.clip(np.abs(np.cos(np.pi * phase)) * 1.3 - 0.3, 0.0, None)
+        # One target per tap; the finger moves on to the next while it is lifted.
+        hold = k // 24 + np.clip((phase - 0.7) / 0.3, 0.0, 1.0)
+        hold = np.floor(hold) + 0.5 - 0.5 * np.cos(np.pi * (hold - np.floor(hold)))
+        cx = x0 + 12.0 * np.sin(1.7 * hold)
+        cy = PHONE.screen_centre_mm[1] + 22.0 * np.cos(1.1 * hold)
+    elif motion == "hover":
+        z = 18.0 + 8.0 * np.sin(2 * np.pi * k / 80.0)
+    elif motion == "drag":
+        z = np.full(n_frames, 4.0)
+    else:
+        raise ValueError(f"motion must be tap, hover or drag, got {motion!r}")
+    yaw = yaw0 + _smooth(rng, n_frames, np.radians(8), 60)
+    pitch = pitch0 + _smooth(rng, n_frames, np.radians(8), 50)
+    roll = roll0 + _smooth(rng, n_frames, np.radians(10), 70)
+    flex = np.radians(25.0) + _smooth(rng, n_frames, np.radians(8), 60)
+    states = []
+    for i in range(n_frames):
+        axis = np.array([np.cos(pitch[i]) * np.cos(yaw[i]), np.cos(pitch[i]) * np.sin(yaw[i]), np.sin(pitch[i])])
+        states.append(FingerState(np.array([cx[i], cy[i], z[i]]), axis, float(roll[i]), float(flex[i])))
+    return states

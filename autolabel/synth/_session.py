@@ -1,0 +1,147 @@
+"""Synthetic sessions of preprocessed views and masks, with their ground truth."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import VIEWS
+from ..io import write_png
+from ..meshes import Mesh, builtin
+from ..rig import Rig, save_rig
+from ._draw import background, draw_mask, draw_rgb, project_cv
+from ._finger import FPS, finger_parts, pose_from_state, trajectory
+from ._mask_noise import MaskNoise, corrupt_mask, gross_failure
+from ._rig import paper_rig
+
+__all__ = ["SessionTruth", "load_truth", "make_session", "truth_prep"]
+
+
+@dataclass(frozen=True)
+class SessionTruth:
+    """Ground truth of a synthetic session (also saved as ``truth.npz``).
+
+    ``present[i]`` is False for the "no finger" frames; their poses are NaN.
+    """
+
+    path: Path
+    stems: tuple[str, ...]
+    hand: str
+    digit: str
+    rotation: np.ndarray  # (N, 3, 3) mesh → phone
+    translation: np.ndarray  # (N, 3) mm
+    tip: np.ndarray  # (N, 3) mm, phone frame
+    tip_2d: np.ndarray  # (N, 2, 2) px, views (rear, top)
+    present: np.ndarray  # (N,) bool
+    distal_mask: np.ndarray = field(repr=False)  # (N, 2, H, W) bool
+
+
+def truth_prep(truth: SessionTruth, i: int, rig: Rig, mesh: Mesh, on_vertex: bool = False):
+    """Return what a perfect front end would find on frame ``i``: a :class:`~autolabel.targets.FramePrep`.
+
+    The true distal-phalanx masks as the refined masks, the projected tip vertex as each
+    view's 2D tip (``on_vertex`` marks it as such for the fit), the phalanx's image direction
+    from the mask's principal axis, θ from the true tip's depth. It isolates the fitter from
+    the tip detector in tests and benchmarks.
+    """
+    from ..targets import FramePrep
+    from ..tips import default_theta, principal_axis
+
+    stem = truth.stems[i]
+    if not truth.present[i]:
+        return FramePrep(stem, reason="no finger", label="no_finger")
+    prep = FramePrep(stem, label=truth.digit)
+    reference = rig.phone.screen_centre_mm
+    for j, v in enumerate(VIEWS):
+        m, tip = truth.distal_mask[i, j], truth.tip_2d[i, j]
+        c, a = principal_axis(m)
+        prep.tips[j], prep.axes[j] = tip, a if a @ (tip - c) >= 0 else -a
+        prep.theta[j] = default_theta(rig[v], mesh.length_mm, tip_mm=truth.tip[i], reference_mm=reference)
+        prep.on_vertex[j] = on_vertex
+        prep.refined.append(m)
+    return prep
+
+
+def make_session(
+    out_dir: str | os.PathLike,
+    hand: str = "right",
+    digit: str = "index",
+    motion: str = "tap",
+    n_frames: int = 48,
+    noise: MaskNoise | None = None,
+    seed: int = 0,
+    rgb: bool = True,
+    no_finger_frames: int = 0,
+    mesh: Mesh | None = None,
+    view_size: int = 256,
+) -> SessionTruth:
+    """Write a synthetic session folder (DESIGN.md's input contract) and return its truth.
+
+    Writes ``rig.json``, ``session.json``, ``masks/{rear,top}/NNNNNN.png`` (the whole visible
+    finger, optionally corrupted by ``noise``), ``views/{rear,top}/NNNNNN.png`` when ``rgb``,
+    and ``truth.npz``. The first ``no_finger_frames`` frames show no finger.
+    """
+    out = Path(out_dir)
+    rig = paper_rig(view_size)
+    mesh = mesh if mesh is not None else builtin(digit)
+    rng = np.random.default_rng(seed + 1000)
+    states = trajectory(hand, digit, motion, n_frames, seed)
+    views = VIEWS
+    for sub in ("masks", "views") if rgb else ("masks",):
+        for v in views:
+            (out / sub / v).mkdir(parents=True, exist_ok=True)
+    save_rig(rig, out / "rig.json")
+    stems = tuple(f"{i:06d}" for i in range(no_finger_frames + n_frames))
+    (out / "session.json").write_text(json.dumps({
+        "hand": hand, "digit": digit, "fps": FPS, "synthetic": True, "motion": motion,
+        "no_finger_frames": list(stems[:no_finger_frames]),
+    }, indent=1))
+    bgs = {v: background(rig[v], seed=7 + i) for i, v in enumerate(views)}
+    n = len(stems)
+    h, w = rig["rear"].image_size[1], rig["rear"].image_size[0]
+    rot = np.full((n, 3, 3), np.nan)
+    trans = np.full((n, 3), np.nan)
+    tip = np.full((n, 3), np.nan)
+    tip_2d = np.full((n, 2, 2), np.nan)
+    distal = np.zeros((n, 2, h, w), bool)
+    present = np.zeros(n, bool)
+    for i, stem in enumerate(stems):
+        if i < no_finger_frames:
+            parts, R, t = [], np.eye(3), np.zeros(3)
+        else:
+            st = states[i - no_finger_frames]
+            R, t = pose_from_state(mesh, st)
+            parts = finger_parts(mesh, digit, st.flexion)
+            rot[i], trans[i], tip[i], present[i] = R, t, R @ mesh.tip + t, True
+        for j, v in enumerate(views):
+            cam = rig[v]
+            full = draw_mask(cam, parts, R, t) if parts else np.zeros((h, w), bool)
+            if parts:
+                distal[i, j] = draw_mask(cam, parts[:1], R, t)
+                tip_2d[i, j] = project_cv(cam, tip[i][None])[0][0]
+            shown = corrupt_mask(full, noise, rng) if noise is not None else full
+            if noise is not None and noise.failures > 0 and parts and rng.random() < noise.failures:
+                shown = gross_failure(shown, distal[i, j], rng)
+            write_png(out / "masks" / v / f"{stem}.png", shown.astype(np.uint8) * 255)
+            if rgb:
+                view = draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v]
+                write_png(out / "views" / v / f"{stem}.png", view)
+    np.savez_compressed(
+        out / "truth.npz", stems=np.array(stems), rotation=rot, translation=trans, tip=tip,
+        tip_2d=tip_2d, present=present, distal_mask=distal, hand=hand, digit=digit,
+    )
+    return SessionTruth(out, stems, hand, digit, rot, trans, tip, tip_2d, present, distal)
+
+
+def load_truth(session_dir: str | os.PathLike) -> SessionTruth:
+    """Read ``truth.npz`` written by :func:`make_session`."""
+    p = Path(session_dir)
+    z = np.load(p / "truth.npz", allow_pickle=False)
+    return SessionTruth(
+        p, tuple(str(s) for s in z["stems"]), str(z["hand"]), str(z["digit"]), z["rotation"],
+        z["translation"], z["tip"], z["tip_2d"], z["present"], z["distal_mask"],
+    )
