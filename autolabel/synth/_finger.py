@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +11,10 @@ import trimesh
 from ..meshes import Mesh
 from ._rig import PHONE
 
-__all__ = ["FINGERS", "FPS", "FingerShape", "FingerState", "finger_parts", "pose_from_state", "trajectory"]
+__all__ = [
+    "FINGERS", "FPS", "FingerShape", "FingerState", "blend_states", "finger_parts", "pose_from_state", "timeline",
+    "trajectory",
+]
 
 #: Frames per second of every synthetic trajectory.
 FPS = 30
@@ -30,12 +34,18 @@ FINGERS = {
 }
 
 
-def _segment_mesh(length: float, radius: float) -> trimesh.Trimesh:
-    """Build a capsule from the origin along −x, in the segment's own frame."""
+@functools.lru_cache(maxsize=64)
+def _segment_mesh(length: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Build a capsule from the origin along −x, in the segment's own frame: ``(vertices, faces)``, read-only.
+
+    Cached: building one through trimesh costs more than drawing it.
+    """
     cap = trimesh.creation.capsule(height=length, radius=radius, count=[12, 12])
     cap.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
     cap.apply_translation([-length / 2.0, 0.0, 0.0])
-    return cap
+    vertices, faces = np.array(cap.vertices), np.array(cap.faces)
+    vertices.flags.writeable = faces.flags.writeable = False
+    return vertices, faces
 
 
 def _bend(angle: float) -> np.ndarray:
@@ -50,15 +60,29 @@ def finger_parts(mesh: Mesh, digit: str, flexion: float) -> list[tuple[np.ndarra
     ``flexion`` (rad) bends each joint toward the pad. Returns ``[(vertices, faces), ...]``
     with the distal phalanx first.
     """
-    shape = FINGERS[digit]
     parts = [(np.asarray(mesh.vertices, float), np.asarray(mesh.faces))]
+    segments, _ = _chain(digit, flexion)
+    for R, origin, length, radius in segments:
+        vertices, faces = _segment_mesh(length, radius)
+        parts.append((vertices @ R.T + origin, faces))
+    return parts
+
+
+def _chain(digit: str, flexion: float):
+    """Lay out the proximal segments in the distal mesh frame.
+
+    Returns ``([(R, origin, length_mm, radius_mm), ...], (R, origin))``: each segment's
+    frame (it runs from ``origin`` along ``R``'s −x), then the frame at the chain's end,
+    the knuckle.
+    """
+    shape = FINGERS[digit]
+    segments = []
     origin, R = np.zeros(3), np.eye(3)
     for length, radius in zip(shape.lengths_mm, shape.radii_mm, strict=True):
         R = R @ _bend(flexion)
-        seg = _segment_mesh(length, radius)
-        parts.append((seg.vertices @ R.T + origin, np.asarray(seg.faces)))
+        segments.append((R, origin, length, radius))
         origin = origin + R @ np.array([-length, 0.0, 0.0])
-    return parts
+    return segments, (R, origin)
 
 
 @dataclass(frozen=True)
@@ -144,3 +168,62 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
         axis = np.array([np.cos(pitch[i]) * np.cos(yaw[i]), np.cos(pitch[i]) * np.sin(yaw[i]), np.sin(pitch[i])])
         states.append(FingerState(np.array([cx[i], cy[i], z[i]]), axis, float(roll[i]), float(flex[i])))
     return states
+
+
+#: How far (mm) and which way a finger that leaves the views withdraws: toward the user and up.
+_LEAVE_MM = np.array([0.0, -170.0, 45.0])
+
+
+def timeline(
+    hand: str, digit: str, motion: str, n_frames: int, seed: int = 0, leading: int = 0, middle: int = 0,
+    trailing: int = 0, dwell: int = 0, leave: int = 0,
+) -> list[FingerState | None]:
+    """Fingertip states of a whole session: :func:`trajectory` with the hand away, a dwell and an exit.
+
+    The frames are ``leading`` without a hand, the first half of the finger's frames,
+    ``middle`` without a hand, the second half, then ``trailing`` without a hand. In the
+    first half the finger dwells for ``dwell`` frames at the lowest point of its motion (a
+    long press in ``tap``), with the motion resuming where it stopped; in the middle of the
+    second half it withdraws along ``(0, −170, 45)`` mm and back in ``leave`` frames
+    (a raised cosine), which takes it out of the top view across the view's lower edge.
+
+    Parameters
+    ----------
+    hand, digit, motion, seed : as for :func:`trajectory`.
+    n_frames : frames of the session, all told.
+    leading, middle, trailing, dwell, leave : frame counts.
+
+    Returns
+    -------
+    list of :class:`FingerState` or ``None``
+        One per frame; ``None`` where no hand is in view.
+
+    Raises
+    ------
+    ValueError
+        When the counts do not fit: the dwell must fit in the first half and the exit in
+        the second.
+    """
+    shown = n_frames - leading - middle - trailing
+    first = (shown + 1) // 2
+    if shown < 1 or dwell > first or leave > shown - first:
+        raise ValueError(f"{n_frames} frames cannot hold {leading} + {middle} + {trailing} without a hand, "
+                         f"a dwell of {dwell} in the first half and an exit of {leave} in the second")
+    base = trajectory(hand, digit, motion, shown - max(dwell - 1, 0), seed)
+    order = list(range(len(base)))
+    if dwell:
+        start = int(np.argmin([s.tip[2] for s in base[: first - dwell + 1]]))
+        order = order[:start] + [start] * dwell + order[start + 1:]
+    states = [base[k] for k in order]
+    lift = (shown - first - leave) // 2 + first
+    for k in range(leave):
+        away = 0.5 - 0.5 * np.cos(2 * np.pi * (k + 1) / (leave + 1))
+        s = states[lift + k]
+        states[lift + k] = FingerState(s.tip + away * _LEAVE_MM, s.axis, s.roll, s.flexion)
+    return [None] * leading + states[:first] + [None] * middle + states[first:] + [None] * trailing
+
+
+def blend_states(a: FingerState, b: FingerState, w: float) -> FingerState:
+    """Interpolate the state a fraction ``w`` of the way from ``a`` to ``b`` (the axis is renormalised by the pose)."""
+    return FingerState(a.tip + w * (b.tip - a.tip), a.axis + w * (b.axis - a.axis), a.roll + w * (b.roll - a.roll),
+                       a.flexion + w * (b.flexion - a.flexion))

@@ -25,7 +25,22 @@ __all__ = ["SessionTruth", "load_truth", "make_session", "truth_prep"]
 class SessionTruth:
     """Ground truth of a synthetic session (also saved as ``truth.npz``).
 
-    ``present[i]`` is False for the "no finger" frames; their poses are NaN.
+    ``present[i]`` is False for the "no finger" frames; their poses are NaN. Raw sessions
+    (:func:`~autolabel.synth.make_raw_session`) also have the masks a perfect segmenter
+    would give, and the frames in which the finger shows in neither view; for
+    :func:`make_session` these are ``None`` (its ``masks/`` are the full masks, before noise).
+
+    Attributes
+    ----------
+    full_mask : ``(N, 2, H, W)`` bool, or None
+        The labelled finger's visible pixels per frame and view: all its segments, less
+        what the rest of the hand hides.
+    distractor_mask : ``(N, 2, H, W)`` bool, or None
+        The visible pixels of the rest of the hand (palm, other fingers): skin that is not
+        the labelled finger.
+    no_finger : ``(N,)`` bool, or None
+        Frames in which no pixel of the labelled finger shows in either view: the frames
+        without a hand, and any in which the finger has left both views.
     """
 
     path: Path
@@ -38,6 +53,9 @@ class SessionTruth:
     tip_2d: np.ndarray  # (N, 2, 2) px, views (rear, top)
     present: np.ndarray  # (N,) bool
     distal_mask: np.ndarray = field(repr=False)  # (N, 2, H, W) bool
+    full_mask: np.ndarray | None = field(default=None, repr=False)
+    distractor_mask: np.ndarray | None = field(default=None, repr=False)
+    no_finger: np.ndarray | None = None
 
 
 def truth_prep(truth: SessionTruth, i: int, rig: Rig, mesh: Mesh, on_vertex: bool = False):
@@ -138,10 +156,11 @@ def make_session(
 
 
 def load_truth(session_dir: str | os.PathLike) -> SessionTruth:
-    """Read ``truth.npz`` written by :func:`make_session`."""
+    """Read ``truth.npz`` written by :func:`make_session` or :func:`~autolabel.synth.make_raw_session`."""
     p = Path(session_dir)
     z = np.load(p / "truth.npz", allow_pickle=False)
+    raw = {k: z[k] for k in ("full_mask", "distractor_mask", "no_finger") if k in z.files}
     return SessionTruth(
         p, tuple(str(s) for s in z["stems"]), str(z["hand"]), str(z["digit"]), z["rotation"],
-        z["translation"], z["tip"], z["tip_2d"], z["present"], z["distal_mask"],
+        z["translation"], z["tip"], z["tip_2d"], z["present"], z["distal_mask"], **raw,
     )
