@@ -101,7 +101,7 @@ def test_preprocessing_recovers_the_rendered_views(tmp_path):
             got = read_rgb(truth.path / "views" / v / f"{stem}.png").astype(float)
             want = _rendered(truth, v, i)
             err = np.abs(got - want)[inner].mean()
-            assert err < 1.0, (stem, v, err)
+            assert err < 0.5, (stem, v, err)  # grey levels; ≈ 0.1 measured
             if truth.present[i]:
                 # Un-mirrored by the corner order: far from the view reflected.
                 assert np.abs(got - want[:, ::-1])[inner].mean() > 3 * err, (stem, v)
@@ -113,7 +113,7 @@ def test_preprocessing_recovers_the_rendered_views(tmp_path):
                 assert _iou(back, mask) >= 0.97, (stem, v, _iou(back, mask))
                 # And the finger found in the recovered view by its colour is the truth mask.
                 found = np.abs(got - CLEAN.flat_grey).max(-1) > 12
-                assert _iou(found, mask) >= 0.9, (stem, v, _iou(found, mask))
+                assert _iou(found, mask) >= 0.97, (stem, v, _iou(found, mask))
     session = open_session(truth.path)
     assert session.stems == truth.stems and session.no_finger_frames == truth.stems[:1]
 
@@ -201,7 +201,7 @@ def test_jpeg_loses_more_at_lower_quality(tmp_path):
         assert path.suffix == (".png" if q is None else ".jpg")
         frames[q] = read_rgb(path).astype(float)
     err95, err40 = (np.abs(frames[q] - frames[None]).mean() for q in (95, 40))
-    assert 0.2 < err95 < 2.0 and err40 > 1.5 * err95, (err95, err40)
+    assert 0.2 < err95 < 2.5 and err40 > 2 * err95, (err95, err40)  # ≈ 1.4 and 3.7 measured
 
 
 def test_motion_blur_smears_the_view_not_the_truth(cluttered, tmp_path):
