@@ -24,6 +24,7 @@ from autolabel.datasets import (
     DatasetError,
     DatasetWarning,
     DatasetWriter,
+    FrameDataset,
     export_npz,
     export_parquet,
     iter_batches,
@@ -297,6 +298,36 @@ def test_iter_batches_shuffles_filters_and_loads_images(tmp_path):
     assert b["images"].shape == (2, 2, SIZE, SIZE, 3) and b["images"].dtype == np.uint8
     rear = cv2.imread(str(folder / "views" / "rear" / f"{b['frame'][0]}.png"))[..., ::-1]
     np.testing.assert_array_equal(b["images"][0, 0], rear)
+
+
+def test_frame_dataset_is_a_picklable_sequence_of_samples(tmp_path):
+    import multiprocessing
+    import pickle
+
+    root, folder = _small_dataset(tmp_path)
+    accepted = load(root, accepted_only=True)
+    frames = FrameDataset(root)
+    assert len(frames) == len(accepted["frame"]) == 5
+    s = frames[1]
+    assert s["frame"] == accepted["frame"][1] and s["tip"].shape == (3,) and s["images"].shape == (2, SIZE, SIZE, 3)
+    rear = cv2.imread(str(folder / "views" / "rear" / f"{s['frame']}.png"))[..., ::-1]
+    np.testing.assert_array_equal(s["images"][0], rear)
+    np.testing.assert_array_equal(frames[-1]["tip"], accepted["tip"][-1])
+    with pytest.raises(IndexError):
+        frames[5]
+    small = FrameDataset(root, image_size=SIZE // 2)
+    np.testing.assert_allclose(small[1]["tip_2d"], (accepted["tip_2d"][1] + 0.5) / 2 - 0.5, atol=1e-5)
+    # Workers get it by pickling, as a DataLoader's do (spawned, as JAX requires).
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        got = pool.map(_frame_of, [(pickle.dumps(frames), i) for i in range(len(frames))])
+    assert got == accepted["frame"].tolist()
+
+
+def _frame_of(job):
+    import pickle
+
+    frames, i = pickle.loads(job[0]), job[1]
+    return str(frames[i]["frame"])
 
 
 # -- exports ---------------------------------------------------------------------------------------

@@ -46,3 +46,17 @@ def test_unknown_keys_and_bad_values_name_the_field():
         LabelSettings.from_dict({"fit": {"solver": {"method": "adam"}}})
     with pytest.raises(SettingsError, match="chunk must be at least 1"):
         LabelSettings.from_dict({"chunk": 0})
+
+
+def test_fixed_length_tuples_round_trip():
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Colour:
+        rgb: tuple[float, float, float] = (0.5, 0.25, 1.0)
+        size: tuple[int, int] = (3, 4)
+
+    assert from_dict(Colour, json.loads(json.dumps(to_dict(Colour((1.0, 2.0, 3.0), (5, 6)))))) == Colour(
+        (1.0, 2.0, 3.0), (5, 6))
+    with pytest.raises(SettingsError, match=r"Colour\.size\[1\]: expected int"):
+        from_dict(Colour, {"size": [1, "x"]})
