@@ -150,7 +150,7 @@ def judged_rows(
     failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
     tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
     verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
-                          session.fps)
+                          session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]))
     R = track.rotation
     R_out = smooth_rotations(R, verdict.smoothed, verdict.half_window, settings.smooth.order, fill=True)
     R_out = np.where(fitted[:, None, None], R_out, R)

@@ -59,6 +59,13 @@ class QualitySettings:
         ``SmoothSettings.sigma_factor``) through the smoother's weights ``w``
         (:func:`autolabel.smooth.noise_gain`). High where the masks are poor and a label
         rests on few fits: at a session's ends, beside rejected frames.
+    min_skin : the view image under each refined mask must look like skin at least this
+        much (mean skin likelihood, :func:`autolabel.segment.skin_likelihood`): a
+        segmenter's ghost of a changed background or of screen content fits as well as a
+        finger, but is not skin-coloured. On raw synthetic sessions real fingers scored
+        0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
+    max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
+        most this far apart (RMS, mm); farther, the views found different things.
     """
 
     min_iou: float = 0.3
@@ -68,6 +75,8 @@ class QualitySettings:
     min_trend_mm: float = 2.0
     trend_half_window: int = 5
     max_label_sigma_mm: float = 3.5
+    min_skin: float = 0.25
+    max_ray_gap_mm: float = 10.0
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -116,6 +125,7 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
 
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
+    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan,
 ) -> list[str]:
     """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
 
@@ -127,10 +137,17 @@ def quality_reasons(
     jump_mm : :func:`neighbour_jumps`' figure.
     q : the thresholds.
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
+    skin : per view, :attr:`autolabel.targets.FramePrep.skin` (NaN: not known, passes).
+    ray_gap_mm : :attr:`autolabel.targets.FramePrep.ray_gap_mm` (NaN passes).
     """
     reasons = []
     if failure:
         reasons.append(f"solver: {failure}")
+    for v, value in zip(VIEWS, skin, strict=True):
+        if value < q.min_skin:  # NaN passes
+            reasons.append(f"not skin under the {v} mask ({value:.2f} < {q.min_skin})")
+    if ray_gap_mm > q.max_ray_gap_mm:
+        reasons.append(f"the views' tips do not meet (rays {ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
         if not value >= q.min_iou:
             reasons.append(f"IoU {v} {value:.2f} < {q.min_iou}")
@@ -173,6 +190,7 @@ class TrackJudgement:
 def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
     quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
+    skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -184,6 +202,8 @@ def judge_track(
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
     fps : the session's frame rate.
+    skin, ray_gap_mm : ``(N, V)`` and ``(N,)``, the front end's evidence
+        (:class:`~autolabel.targets.FramePrep`); None: not checked.
 
     Returns
     -------
@@ -192,9 +212,12 @@ def judge_track(
     tips = np.asarray(tips, np.float64)
     fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)
     jumps = neighbour_jumps(tips, fitted)
+    n = len(tips)
+    skin = np.full((n, len(VIEWS)), np.nan) if skin is None else np.asarray(skin, float)
+    gaps = np.full(n, np.nan) if ray_gap_mm is None else np.asarray(ray_gap_mm, float)
     reasons = [
-        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps)
-        if fitted[i] else [] for i in range(len(tips))
+        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i])
+        if fitted[i] else [] for i in range(n)
     ]
     use = fitted & np.array([not r for r in reasons], bool)
     # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.

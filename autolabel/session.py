@@ -20,7 +20,7 @@ from .preprocess import FrameError, preprocess_session
 from .rig import Rig, check_rig, load_rig
 from .segment import BackgroundSkinSegmenter, load_masks, run_segmenter
 
-__all__ = ["MaskSource", "Session", "SessionError", "open_session"]
+__all__ = ["FrameInputs", "MaskSource", "Session", "SessionError", "open_session"]
 
 
 @dataclass(frozen=True)
@@ -143,6 +143,22 @@ def _session_json(path: Path) -> dict:
     return meta
 
 
+@dataclass(frozen=True)
+class FrameInputs:
+    """What the front end reads of some frames.
+
+    Attributes
+    ----------
+    images : ``{view: {stem: (H, W, 3) uint8 RGB}}`` for the frames whose views could be read.
+    masks : ``{view: {stem: (H, W) bool}}`` for every frame asked for (empty where none).
+    problems : ``{stem: reason}`` for frames whose view or mask file cannot be used.
+    """
+
+    images: Mapping[str, Mapping[str, np.ndarray]]
+    masks: Mapping[str, Mapping[str, np.ndarray]]
+    problems: Mapping[str, str]
+
+
 class MaskSource:
     """Masks of a session by stem: external masks when the session has them, else a segmenter's.
 
@@ -198,7 +214,7 @@ class MaskSource:
             images[s] = image
         return images, problems
 
-    def masks(self, stems: Sequence[str]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str]]:
+    def masks(self, stems: Sequence[str]) -> tuple[Mapping[str, Mapping[str, np.ndarray]], Mapping[str, str]]:
         """Masks of ``stems`` and the frames that cannot be used.
 
         Returns
@@ -207,10 +223,16 @@ class MaskSource:
             empty mask), and ``{stem: reason}`` for frames whose view or mask file cannot be used
             (their masks are empty).
         """
-        out, problems = {}, {}
+        got = self.read(stems)
+        return got.masks, got.problems
+
+    def read(self, stems: Sequence[str]) -> FrameInputs:
+        """Read the view images, masks and problems of ``stems`` (:class:`FrameInputs`)."""
+        out, problems, seen = {}, {}, {}
         for v in VIEWS:
             w, h = self.session.rig[v].image_size
             images, bad = self._views(v, stems)
+            seen[v] = images
             problems.update(bad)
             if self.segmenter is None:
                 got = load_masks(self.session.path, v, list(images), (w, h), problems)
@@ -221,4 +243,4 @@ class MaskSource:
                     got = dict(zip(good, run_segmenter(self.segmenter, np.stack([images[s] for s in good]), v),
                                    strict=True))
             out[v] = {s: np.asarray(got.get(s, np.zeros((h, w), bool)), bool) for s in stems}
-        return out, problems
+        return FrameInputs(seen, out, problems)

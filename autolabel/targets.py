@@ -18,11 +18,12 @@ import numpy as np
 
 from .conventions import VIEWS
 from .fit import FitSettings, FrameTargets
+from .geometry import triangulate
 from .init import InitSettings, default_axis, geometric_init
 from .losses import ViewTargets, view_target_arrays
 from .meshes import Mesh, MeshArrays
 from .rig import Rig
-from .segment import is_no_finger
+from .segment import is_no_finger, skin_likelihood
 from .tips import TipSettings, detect_tips
 
 __all__ = ["FramePrep", "frame_targets", "prepare_frame"]
@@ -43,6 +44,11 @@ class FramePrep:
     full : per view, the cleaned whole-finger mask the tip was found on.
     theta : ``(V,)`` the cut radii θ (px).
     on_vertex : ``(V,)`` views whose tip is the projected tip vertex.
+    skin : ``(V,)`` mean skin likelihood (:func:`autolabel.segment.skin_likelihood`) of the
+        view image under the refined mask: low where a "finger" is a segmentation ghost
+        (changed background, screen content). NaN without view images.
+    ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
+        found different things. NaN where not triangulated.
     """
 
     stem: str
@@ -54,11 +60,13 @@ class FramePrep:
     full: list = field(default_factory=list)
     theta: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), 40.0))
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
+    skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
+    ray_gap_mm: float = float("nan")
 
 
 def prepare_frame(
     stem: str, masks: Mapping[str, np.ndarray], rig: Rig, hand: str, digit: str, mesh: Mesh,
-    settings: TipSettings = TipSettings(),
+    settings: TipSettings = TipSettings(), images: Mapping[str, np.ndarray] | None = None,
 ) -> FramePrep:
     """Segmentation checks and tip detection of one frame (no fitting).
 
@@ -70,6 +78,7 @@ def prepare_frame(
     hand, digit : whose finger.
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
+    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin`.
     """
     prep = FramePrep(stem, label=digit)
     empty = {v: is_no_finger(masks[v], settings.min_area_px) for v in VIEWS}
@@ -92,6 +101,10 @@ def prepare_frame(
         prep.on_vertex[j] = r.on_vertex
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
+        if images is not None and v in images and r.refined.any():
+            prep.skin[j] = float(skin_likelihood(images[v])[r.refined].mean())
+    _, gap = triangulate([rig[v] for v in VIEWS], prep.tips)
+    prep.ray_gap_mm = gap
     return prep
 
 

@@ -69,6 +69,12 @@ class FittedFrames:
 _ARRAYS = ("rotation", "tip", "loss", "steps", "result", "usable", "iou", "tip_uv")
 
 
+def _images_of(images, stem: str) -> dict[str, np.ndarray] | None:
+    if images is None:
+        return None
+    return {v: images[v][stem] for v in images if stem in images[v]}
+
+
 def _padding(n: int) -> list[FramePrep]:
     return [FramePrep(f"padding-{k}", reason="padding") for k in range(n)]
 
@@ -76,7 +82,7 @@ def _padding(n: int) -> list[FramePrep]:
 def fit_frames(
     session: Session, stems: Sequence[str], masks: Mapping[str, Mapping[str, np.ndarray]], mesh: Mesh, settings,
     problems: Mapping[str, str] | None = None, lanes: int = 1, run_length: int | None = None,
-    times: StageTimes | None = None,
+    times: StageTimes | None = None, images: Mapping[str, Mapping[str, np.ndarray]] | None = None,
 ) -> FittedFrames:
     """Front end, targets, starts, fits and measures of consecutive ``stems``, as one track.
 
@@ -92,6 +98,7 @@ def fit_frames(
     run_length : pad the frames to a whole number of runs of this length (default
         ``restart_every``), so that calls of fewer frames reuse one compilation.
     times : where the stages' seconds are added (``tips``, ``targets``, ``fit``, ``measure``).
+    images : ``{view: {stem: (H, W, 3)}}`` view images, for the front end's skin check.
     """
     times = times or StageTimes()
     rig, fs, problems = session.rig, settings.fit, problems or {}
@@ -99,7 +106,7 @@ def fit_frames(
     with times("tips"):
         preps = [FramePrep(s, reason=problems[s], label=session.digit) if s in problems else
                  prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
-                               settings.tips) for s in stems]
+                               settings.tips, _images_of(images, s)) for s in stems]
     n = len(preps)
     per_call = (run_length or fs.tracking.restart_every) * lanes
     padded = preps + _padding(-n % per_call)
@@ -147,21 +154,21 @@ class SessionFits:
             stems_of = {r: self.session.stems[r * R : min(n, (r + 1) * R)] for r in group}
             with self.times("masks"):
                 stems = [s for r in group for s in stems_of[r]]
-                masks, problems = self.source.masks(stems)
-            self._runs.update(zip(group, self._fit_lanes(group, stems_of, masks, problems), strict=True))
+                inputs = self.source.read(stems)
+            self._runs.update(zip(group, self._fit_lanes(group, stems_of, inputs), strict=True))
         for r in [r for r in self._runs if r < wanted[0]]:  # later chunks start later
             del self._runs[r]
         track = FittedFrames.concat([self._runs[r] for r in wanted])
         return track[lo - wanted[0] * R : hi - wanted[0] * R]
 
-    def _fit_lanes(self, group, stems_of, masks, problems) -> list[FittedFrames]:
+    def _fit_lanes(self, group, stems_of, inputs) -> list[FittedFrames]:
         """Fit a group of runs in one call, each run in its own lane (runs padded to full length)."""
         R = self.run_length
         stems, sizes = [], []
         for r in group:
             stems += list(stems_of[r]) + [f"padding-{r}-{k}" for k in range(R - len(stems_of[r]))]
             sizes.append(len(stems_of[r]))
-        problems = {**problems, **{s: "padding" for s in stems if s.startswith("padding-")}}
-        masks = {v: {**masks[v], **{s: None for s in stems if s.startswith("padding-")}} for v in masks}
-        got = fit_frames(self.session, stems, masks, self.mesh, self.settings, problems, self.lanes, R, self.times)
+        problems = {**inputs.problems, **{s: "padding" for s in stems if s.startswith("padding-")}}
+        got = fit_frames(self.session, stems, inputs.masks, self.mesh, self.settings, problems, self.lanes, R,
+                         self.times, inputs.images)
         return [got[k * R : k * R + sizes[k]] for k in range(len(group))]

@@ -82,3 +82,21 @@ def test_a_solver_failure_is_rejected_and_relabelled():
     v = judge_track(truth, np.ones(30, bool), failures, np.full((30, 2), 0.9), np.full((30, 2), 1.0))
     assert not v.accepted[12] and v.reasons[12] == ["solver: nonlinear_divergence"] and not v.smoothed[12]
     assert v.accepted[np.arange(30) != 12].all()
+
+
+def test_ghosts_and_disagreeing_views_are_rejected():
+    q = QualitySettings()
+    ok = ((0.9, 0.9), (1.0, 1.0), 0.5, q)
+    assert quality_reasons("", *ok, skin=(0.8, 0.5), ray_gap_mm=1.0) == []
+    (r,) = quality_reasons("", *ok, skin=(0.8, 0.1), ray_gap_mm=1.0)
+    assert r.startswith("not skin under the top mask")
+    (r,) = quality_reasons("", *ok, skin=(0.8, 0.5), ray_gap_mm=14.0)
+    assert r.startswith("the views' tips do not meet")
+    assert quality_reasons("", *ok) == []  # unknown evidence (NaN) passes
+    # Through the track: a ghost frame is rejected and its label filled from its neighbours.
+    t = np.arange(30, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    skin = np.full((30, 2), 0.7)
+    skin[7] = (0.1, 0.05)
+    v = judge_track(track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0), skin=skin)
+    assert not v.accepted[7] and "not skin" in v.reasons[7][0] and v.accepted[np.arange(30) != 7].all()
