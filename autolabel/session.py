@@ -22,6 +22,10 @@ from .segment import BackgroundSkinSegmenter, load_masks, run_segmenter
 
 __all__ = ["FrameInputs", "MaskSource", "Session", "SessionError", "open_session"]
 
+#: Frames among which the built-in segmenter's background frames are chosen, when the
+#: session names none (a bound on memory: the candidates of a view are held at once).
+BACKGROUND_CANDIDATES = 128
+
 
 @dataclass(frozen=True)
 class Session:
@@ -180,10 +184,12 @@ class MaskSource:
         if not session.has_masks:
             seg = segmenter or BackgroundSkinSegmenter()
             if isinstance(seg, BackgroundSkinSegmenter) and seg.backgrounds is None:
-                # Background model from the frames the session names as empty, else chosen.
-                step = 4
+                # Background model from the frames the session names as empty, else chosen among
+                # up to BACKGROUND_CANDIDATES frames spread over the whole session (empty frames
+                # are often a few in a row, anywhere).
+                stems = [st for st in session.stems if st not in session.bad_frames]
+                every = stems[:: max(1, -(-len(stems) // BACKGROUND_CANDIDATES))]
                 for v in VIEWS:
-                    every = session.stems[: step * seg.max_background_frames : step]
                     names = list(session.no_finger_frames) or list(every)
                     images, _ = self._views(v, names)
                     if not images:

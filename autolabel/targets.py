@@ -67,6 +67,7 @@ class FramePrep:
 def prepare_frame(
     stem: str, masks: Mapping[str, np.ndarray], rig: Rig, hand: str, digit: str, mesh: Mesh,
     settings: TipSettings = TipSettings(), images: Mapping[str, np.ndarray] | None = None,
+    hints: Mapping[str, np.ndarray] | None = None,
 ) -> FramePrep:
     """Segmentation checks and tip detection of one frame (no fitting).
 
@@ -79,6 +80,8 @@ def prepare_frame(
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
     images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin`.
+    hints : view → ``(2,)`` px where the finger was a frame before (its tip): the mask
+        region nearest it is followed (:func:`autolabel.tips.detect_tips`).
     """
     prep = FramePrep(stem, label=digit)
     empty = {v: is_no_finger(masks[v], settings.min_area_px) for v in VIEWS}
@@ -88,7 +91,7 @@ def prepare_frame(
     if any(empty.values()):
         prep.reason = "finger in one view only (" + ", ".join(v for v in VIEWS if empty[v]) + " empty)"
         return prep
-    results, _ = detect_tips(masks, rig, hand, digit, mesh.length_mm, settings)
+    results, _ = detect_tips(masks, rig, hand, digit, mesh.length_mm, settings, hints)
     bad = [f"{v}: {r.reason}" for v, r in results.items() if not r.ok]
     if bad:
         prep.reason = "tip not found (" + "; ".join(bad) + ")"

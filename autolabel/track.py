@@ -104,9 +104,16 @@ def fit_frames(
     rig, fs, problems = session.rig, settings.fit, problems or {}
     arrays = MeshArrays.from_mesh(mesh)
     with times("tips"):
-        preps = [FramePrep(s, reason=problems[s], label=session.digit) if s in problems else
-                 prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
-                               settings.tips, _images_of(images, s)) for s in stems]
+        preps: list[FramePrep] = []
+        for s in stems:
+            if s in problems:
+                preps.append(FramePrep(s, reason=problems[s], label=session.digit))
+                continue
+            # Follow the finger from the frame before, where it was found in both views.
+            last = preps[-1] if preps and not preps[-1].reason else None
+            hints = None if last is None else dict(zip(VIEWS, last.tips, strict=True))
+            preps.append(prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
+                                       settings.tips, _images_of(images, s), hints))
     n = len(preps)
     per_call = (run_length or fs.tracking.restart_every) * lanes
     padded = preps + _padding(-n % per_call)

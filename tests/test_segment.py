@@ -146,7 +146,7 @@ def test_fit_background_is_robust_median():
 def test_no_still_frame_warns():
     views, _ = session_views()
     moving = views[[i for i in range(len(views)) if i not in NO_FINGER]]
-    with pytest.warns(MaskWarning, match="no frame without motion"):
+    with pytest.warns(MaskWarning, match="no frame without the finger"):
         assert len(choose_background_frames(moving)) == 1
 
 

@@ -96,15 +96,17 @@ def choose_background_frames(
     max_frames: int = 16,
     still_fraction: float = 0.002,
     diff_threshold: float = 20.0,
-    sample: int = 64,
+    sample: int = 128,
+    skin_margin: float = 0.002,
 ) -> np.ndarray:
     """Pick frames where nothing is in front of the background.
 
-    The temporal median of (up to ``sample`` evenly spaced) frames is the background
-    wherever the finger covers a pixel in fewer than half of them; each frame is scored by
-    the fraction of pixels that differ from it by more than ``diff_threshold``; the median
-    is then recomputed from the best-scoring quarter and the frames scored again, which
-    removes the finger's trace from the reference.
+    A frame without the finger has the least skin in it: the frames whose skin-coloured
+    area (:func:`skin_likelihood` > ½) is within ``skin_margin`` of the least are taken as
+    the reference (their median), and every frame is scored by the fraction of its pixels
+    that differ from that reference by more than ``diff_threshold``. A temporal median of
+    all frames would not do: a finger that stays in one region of a view for more than half
+    of the session (the rear view sees it from behind, moving little) is in that median.
 
     Parameters
     ----------
@@ -114,31 +116,36 @@ def choose_background_frames(
         (0.002 of a 256 × 256 view is 131 px, below any visible finger).
     diff_threshold : grey levels (0–255; largest channel, 5 × 5 px mean) for a pixel to
         count as changed.
-    sample : frames used for the median (memory and time stay bounded on long sessions).
+    sample : frames considered (evenly spaced; memory and time stay bounded on long sessions).
+    skin_margin : fraction of the view's pixels by which a reference frame's skin area may
+        exceed the least.
 
     Returns
     -------
-    Sorted ``int`` indices into ``views``; at least one. When no frame qualifies, the
-    stillest one is returned and a :class:`MaskWarning` says the background model will
-    contain whatever did not move away.
+    Sorted ``int`` indices into ``views``; at least one. When fewer than two frames agree
+    with the reference (one frame alone may hold the smallest finger), the stillest is
+    returned and a :class:`MaskWarning` says the background model may contain the finger.
     """
     views = np.asarray(views)
     n = len(views)
     if n == 0:
         raise ValueError("no views to choose background frames from")
     pick = np.unique(np.linspace(0, n - 1, min(n, sample)).round().astype(int))
-    fraction = _changed_fraction(views, np.median(views[pick], axis=0), diff_threshold)
-    # At least 3 frames: the median of one or two frames would be those frames themselves.
-    best = np.argsort(fraction, kind="stable")[: min(n, max(3, n // 4))]
-    fraction = _changed_fraction(views, np.median(views[best], axis=0), diff_threshold)
+    skin = np.array([np.mean(cv2.blur(skin_likelihood(views[i]), (5, 5)) > 0.5) for i in pick])
+    seed = pick[skin <= skin.min() + skin_margin]
+    fraction = np.full(n, np.inf)
+    fraction[pick] = _changed_fraction(views[pick], np.median(views[seed], axis=0), diff_threshold)
     order = np.argsort(fraction, kind="stable")
     chosen = [i for i in order[:max_frames] if fraction[i] <= still_fraction]
-    if not chosen:
-        chosen = [int(order[0])]
+    # One frame alone proves nothing (it matches itself): it may be the frame with the
+    # smallest finger. Frames without the finger come in agreeing pairs at least.
+    if len(chosen) < 2:
+        chosen = chosen or [int(order[0])]
         warnings.warn(MaskWarning(
-            f"no frame without motion found (stillest frame {chosen[0]} has "
-            f"{100 * fraction[chosen[0]]:.2f} % of its pixels changed); the background model "
-            "will contain the finger: give the session's no-finger frames or external masks"), stacklevel=2)
+            f"no frame without the finger found (the frames with the least skin, e.g. {int(seed[0])}, have "
+            f"{100 * skin.min():.2f} % of skin-coloured pixels, the median frame {100 * np.median(skin):.2f} %); "
+            "the background model will contain the finger: give the session's no-finger frames or external masks"),
+            stacklevel=2)
     return np.sort(np.asarray(chosen, dtype=int))
 
 

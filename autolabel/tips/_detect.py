@@ -299,6 +299,7 @@ def detect_tips(
     digit: str,
     length_mm: float,
     settings: TipSettings = TipSettings(),
+    hints: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[dict[str, TipResult], np.ndarray | None]:
     """:func:`detect_tip` in every view, with θ from the depth of the triangulated tip.
 
@@ -320,6 +321,9 @@ def detect_tips(
     length_mm : phalanx length (``Mesh.length_mm``).
     settings : :class:`~autolabel.tips.TipSettings`; ``theta_factor`` and
         ``theta_fallback_px`` go to :func:`default_theta`.
+    hints : view → ``(2,)`` px, e.g. the previous frame's tip: keep the mask region nearest
+        it rather than the largest (``detect_tip``'s ``hint_uv``), so that a hand or another
+        finger larger than the labelled one does not take its place.
 
     Returns
     -------
@@ -336,8 +340,9 @@ def detect_tips(
         views = [v for v in rig.views if v in results]
         return triangulate([rig[v] for v in views], _stack_uv({v: r.tip_uv for v, r in results.items()}, views))
 
-    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=lambda uv, view=view: theta(view, uv))
-           for view, m in masks.items()}
+    hints = hints or {}
+    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=lambda uv, view=view: theta(view, uv),
+                            hint_uv=hints.get(view)) for view, m in masks.items()}
     X, gap = triangulated(out)
     if X is None or not gap <= settings.max_ray_gap_mm:
         return out, None
@@ -348,7 +353,7 @@ def detect_tips(
             ratio = theta(view, tip_mm=X) / r.theta_px
             if not 1.0 / settings.max_theta_ratio <= ratio <= settings.max_theta_ratio:
                 return out, None
-    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=theta(view, tip_mm=X))
+    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=theta(view, tip_mm=X), hint_uv=hints.get(view))
            for view, m in masks.items()}
     X2, gap = triangulated(out)
     if X2 is not None and gap <= settings.max_ray_gap_mm:
