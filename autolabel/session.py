@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .conventions import DIGITS, HANDS, VIEWS
-from .errors import ImageReadError, SessionError
+from .errors import ImageReadError, MaskError, SessionError
 from .io import list_images, read_json, read_rgb
 from .preprocess import FrameError, preprocess_session
 from .rig import Rig, check_rig, load_rig
@@ -181,6 +181,9 @@ class MaskSource:
     def __init__(self, session: Session, segmenter: Callable | None = None):
         self.session = session
         self.segmenter = None
+        #: Why the default segmenter cannot serve this session (every frame is then rejected
+        #: with it): its background model would hold the finger or a changing scene.
+        self.failure = ""
         if not session.has_masks:
             seg = segmenter or BackgroundSkinSegmenter()
             if isinstance(seg, BackgroundSkinSegmenter) and seg.backgrounds is None:
@@ -197,7 +200,11 @@ class MaskSource:
                                            "to fit the background model")
                     imgs = np.stack(list(images.values()))
                     frames = list(range(len(imgs))) if session.no_finger_frames else None
-                    seg = seg.fit(imgs, v, frames=frames)
+                    try:
+                        seg = seg.fit(imgs, v, frames=frames, strict=True)
+                    except MaskError as e:
+                        self.failure = f"{session.path / 'views' / v}: the built-in segmenter cannot be used: {e}"
+                        break
             self.segmenter = seg
 
     def _views(self, view: str, stems: Sequence[str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
@@ -240,6 +247,9 @@ class MaskSource:
             images, bad = self._views(v, stems)
             seen[v] = images
             problems.update(bad)
+            if self.failure:
+                problems.update({s: self.failure for s in stems if s not in problems})
+                images = {}
             if self.segmenter is None:
                 got = load_masks(self.session.path, v, list(images), (w, h), problems)
             else:

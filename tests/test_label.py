@@ -429,6 +429,15 @@ def test_one_bad_file_costs_its_frame_only(small, tmp_path, case):
     assert np.isfinite(d["loss"][others]).sum() >= 2, list(d["reason"])  # the rest is still fitted
 
 
+def test_without_background_frames_the_builtin_segmenter_accepts_nothing(tmp_path):
+    # Every frame shows the finger: a background model would hold it. Better no labels than wrong ones.
+    truth = synth.make_session(tmp_path / "busy", "right", "index", "tap", 6, rgb=True, no_finger_frames=0)
+    shutil.rmtree(truth.path / "masks")
+    d = load(_label(truth.path, tmp_path).out)
+    assert list(d["frame"]) == list(truth.stems) and not d["accepted"].any()
+    assert all("built-in segmenter cannot be used" in r and "no two frames" in r for r in d["reason"]), d["reason"]
+
+
 def test_an_unreadable_view_costs_its_frame_with_the_segmenter(tmp_path):
     truth = synth.make_session(tmp_path / "seg", "right", "index", "tap", 4, rgb=True, no_finger_frames=2)
     shutil.rmtree(truth.path / "masks")

@@ -146,8 +146,10 @@ def test_fit_background_is_robust_median():
 def test_no_still_frame_warns():
     views, _ = session_views()
     moving = views[[i for i in range(len(views)) if i not in NO_FINGER]]
-    with pytest.warns(MaskWarning, match="no frame without the finger"):
+    with pytest.warns(MaskWarning, match="no two frames without the finger agree"):
         assert len(choose_background_frames(moving)) == 1
+    with pytest.raises(MaskError, match="no two frames without the finger agree"):
+        choose_background_frames(moving, strict=True)
 
 
 # --------------------------------------------------------------------------- plug-ins and quality

@@ -98,6 +98,7 @@ def choose_background_frames(
     diff_threshold: float = 20.0,
     sample: int = 128,
     skin_margin: float = 0.002,
+    strict: bool = False,
 ) -> np.ndarray:
     """Pick frames where nothing is in front of the background.
 
@@ -119,6 +120,8 @@ def choose_background_frames(
     sample : frames considered (evenly spaced; memory and time stay bounded on long sessions).
     skin_margin : fraction of the view's pixels by which a reference frame's skin area may
         exceed the least.
+    strict : raise :class:`~autolabel.errors.MaskError` instead of warning when no two frames
+        agree (a background model would hold the finger, or a changing scene).
 
     Returns
     -------
@@ -141,11 +144,12 @@ def choose_background_frames(
     # smallest finger. Frames without the finger come in agreeing pairs at least.
     if len(chosen) < 2:
         chosen = chosen or [int(order[0])]
-        warnings.warn(MaskWarning(
-            f"no frame without the finger found (the frames with the least skin, e.g. {int(seed[0])}, have "
-            f"{100 * skin.min():.2f} % of skin-coloured pixels, the median frame {100 * np.median(skin):.2f} %); "
-            "the background model will contain the finger: give the session's no-finger frames or external masks"),
-            stacklevel=2)
+        message = (f"no two frames without the finger agree (the frames with the least skin, e.g. {int(seed[0])}, "
+                   f"differ from each other or hold a finger); a background model would hold the finger or a "
+                   "changing scene: give the session's no-finger frames, external masks or a trained segmenter")
+        if strict:
+            raise MaskError(message)
+        warnings.warn(MaskWarning(message), stacklevel=2)
     return np.sort(np.asarray(chosen, dtype=int))
 
 
@@ -299,7 +303,8 @@ class BackgroundSkinSegmenter:
     max_background_frames: int = 16
     backgrounds: Mapping[str, BackgroundModel] | None = field(default=None, compare=False, repr=False)
 
-    def fit(self, views: np.ndarray, view: str, frames: Sequence[int] | None = None) -> BackgroundSkinSegmenter:
+    def fit(self, views: np.ndarray, view: str, frames: Sequence[int] | None = None,
+            strict: bool = False) -> BackgroundSkinSegmenter:
         """Return a copy holding a background model for ``view``.
 
         Parameters
@@ -308,9 +313,11 @@ class BackgroundSkinSegmenter:
         view : the view name.
         frames : indices of frames known to show no finger; ``None`` chooses them
             (:func:`choose_background_frames`).
+        strict : refuse (``MaskError``) rather than warn when no background frames are found.
         """
         views = np.asarray(views)
-        chosen = choose_background_frames(views, self.max_background_frames) if frames is None else frames
+        chosen = (choose_background_frames(views, self.max_background_frames, strict=strict) if frames is None
+                  else frames)
         model = fit_background(views[np.asarray(chosen, dtype=int)])
         return replace(self, backgrounds={**(self.backgrounds or {}), view: model})
 
