@@ -259,7 +259,10 @@ class BackgroundSkinSegmenter:
     Per pixel, the change score is the distance to the background model in L*a*b*, per
     channel in units of the background's robust spread (floored by ``sigma_floor_lab``),
     with lightness down-weighted by ``luminance_weight`` so that shading and shadows count
-    less than a change of hue. It is multiplied by a soft skin weight
+    less than a change of hue; a pixel that only darkens (its chroma within ``shadow_chroma``
+    robust spreads of the background's) is a shadow, and its lightness change is scaled by
+    ``shadow_weight`` (a finger's shadow on a desk otherwise joins the finger's mask, and its
+    far end becomes the tip). It is multiplied by a soft skin weight
     ``skin_floor + (1 - skin_floor) · skin_likelihood`` — a change of non-skin colour must
     be ``1 / skin_floor`` times larger to count — and thresholded with :func:`hysteresis`
     (``threshold``, grown down to ``grow_threshold``); then :func:`clean_mask` (open, close,
@@ -277,6 +280,8 @@ class BackgroundSkinSegmenter:
     sigma_floor_lab : smallest noise spread (L*a*b* units) assumed per channel; it sets the
         tolerance when the background frames agree exactly (renders, K = 1).
     luminance_weight : weight of the L* channel relative to a*, b*.
+    shadow_chroma, shadow_weight : what counts as a shadow (above), and how much of its
+        lightness change still counts.
     threshold : the score (in robust standard deviations) above which a pixel is finger.
     grow_threshold : the lower score down to which a finger region grows (:func:`hysteresis`).
     skin_mean_crcb, skin_sd_crcb, skin_floor : the skin prior (:func:`skin_likelihood`).
@@ -292,6 +297,8 @@ class BackgroundSkinSegmenter:
 
     sigma_floor_lab: float = 2.0
     luminance_weight: float = 0.5
+    shadow_chroma: float = 3.0
+    shadow_weight: float = 0.1
     threshold: float = 5.0
     grow_threshold: float = 2.5
     skin_mean_crcb: tuple[float, float] = (150.0, 108.0)
@@ -326,7 +333,10 @@ class BackgroundSkinSegmenter:
         lab = to_lab(frame)
         spread = np.maximum(model.sigma_lab, np.float32(self.sigma_floor_lab))
         z = (lab - model.median_lab) / spread
-        z[..., 0] *= np.float32(self.luminance_weight)
+        chroma = np.sqrt(z[..., 1] ** 2 + z[..., 2] ** 2)
+        shadow = (z[..., 0] < 0) & (chroma < self.shadow_chroma)
+        z[..., 0] *= np.where(shadow, np.float32(self.shadow_weight * self.luminance_weight),
+                              np.float32(self.luminance_weight))
         change = np.sqrt(np.einsum("hwc,hwc->hw", z, z))
         skin = skin_likelihood(frame, self.skin_mean_crcb, self.skin_sd_crcb)
         return change * (np.float32(self.skin_floor) + np.float32(1 - self.skin_floor) * skin)

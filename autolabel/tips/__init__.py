@@ -67,6 +67,7 @@ from ._curves import (
     extreme_point,
     fit_curve,
     principal_axis,
+    without_broad_parts,
 )
 from ._detect import SCREEN_REF_Z_MM, TipResult, default_theta, detect_tip, detect_tips
 from ._rules import DEFAULT_DIRECTIONS, DIRECTION_UV, TipSettings, direction_vector
@@ -76,4 +77,5 @@ __all__ = [
     "DEFAULT_DIRECTIONS", "DIRECTION_UV", "SCREEN_REF_Z_MM", "Curve", "TipResult", "TipSettings", "chord_axis",
     "clean_mask", "correct_vertices", "curve_crossings", "default_theta", "detect_tip", "detect_tips",
     "direction_vector", "disc_cut", "extreme_point", "fit_curve", "principal_axis", "rim_theta", "vertex_offset",
+    "without_broad_parts",
 ]

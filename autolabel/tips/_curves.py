@@ -17,7 +17,7 @@ from ._rules import direction_vector
 
 __all__ = [
     "Curve", "chord_axis", "clean_mask", "curve_crossings", "disc_cut", "extreme_point", "fit_curve",
-    "principal_axis",
+    "principal_axis", "without_broad_parts",
 ]
 
 
@@ -408,3 +408,38 @@ def extreme_point(mask: np.ndarray, near_uv, direction, radius_px: float) -> np.
     corners = (pts[:, None, :] + 0.5 * np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]])).reshape(-1, 2)
     along = corners @ d
     return corners[along >= along.max() - 0.5].mean(0)
+
+
+def without_broad_parts(
+    mask: np.ndarray, half_width_px: float, min_area_px: int, hint_uv=None
+) -> tuple[np.ndarray, int]:
+    """``mask`` without the parts wider than ``2 · half_width_px``: a palm or a fist beside a finger.
+
+    The parts that a disc of radius ``half_width_px`` fits into (a morphological opening)
+    are removed, and of what is left the component holding, or nearest, ``hint_uv`` is kept,
+    else the largest. A finger is narrower than the disc everywhere, so a mask of a finger
+    alone comes back whole.
+
+    Parameters
+    ----------
+    mask : (H, W) bool.
+    half_width_px : half the widest a finger can be here (px).
+    min_area_px : what is left must keep a region at least this large; otherwise (a mask that
+        is all broad, e.g. a finger seen end-on up close) the mask comes back whole.
+    hint_uv : optional (2,) px.
+
+    Returns
+    -------
+    (mask, removed) : the mask, and how many pixels were removed.
+    """
+    r = int(np.ceil(half_width_px))
+    if r < 1:
+        return mask, 0
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    broad = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, disc).astype(bool)
+    if not broad.any():
+        return mask, 0
+    narrow, _ = clean_mask(mask & ~broad, 0, 1.0, hint_uv)
+    if narrow.sum() < min_area_px:
+        return mask, 0
+    return narrow, int(mask.sum() - narrow.sum())

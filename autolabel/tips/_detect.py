@@ -14,7 +14,9 @@ import cv2
 import numpy as np
 
 from ..geometry import depth_at_plane, depth_of, pixel_rays, triangulate
-from ._curves import _axis_toward, _fit_points, _transitions, clean_mask, curve_crossings, disc_cut, fit_curve
+from ._curves import (
+    _axis_toward, _fit_points, _transitions, clean_mask, curve_crossings, disc_cut, fit_curve, without_broad_parts,
+)
 from ._rules import TipSettings, direction_vector
 from ._vertex import _stack_uv, correct_vertices
 
@@ -250,17 +252,6 @@ def detect_tip(
         return TipResult(None, empty, reason=f"mask too small ({area} px < {settings.min_area_px})",
                          warnings=warnings, mask=m)
 
-    cands, along = _crossings(m, settings)
-    if len(cands) < 2:
-        # The bounding box misleads on a blob; the other orientation is the paper's other curve.
-        cands2, _ = _crossings(m, settings, along="v" if along == "u" else "u")
-        if len(cands2) >= 2:
-            cands = cands2
-            warnings += ("the curve of the bounding box's orientation crossed the contour < 2 times",)
-    if len(cands) < 2:
-        return TipResult(None, empty, reason="tip not found", warnings=warnings, candidates=cands, mask=m)
-    tip = _pick(cands, d, m.shape, settings.border_px)
-
     theta = settings.theta_for(view)
     if theta is None:
         theta = theta_px if theta_px is not None else settings.theta_fallback_px
@@ -271,6 +262,25 @@ def detect_tip(
         except Exception as e:  # a caller's θ function must not take the frame down
             return f"theta function failed: {e!r}"
 
+    if settings.max_width_factor is not None:
+        # θ is the phalanx's image length with a margin; its DIP end's half width follows.
+        r0 = radius(np.argwhere(m).mean(0)[::-1])
+        if not isinstance(r0, str) and np.isfinite(r0) and r0 > 0:
+            half_width = settings.rim_radius_factor / settings.theta_factor * r0
+            m, cut = without_broad_parts(m, settings.max_width_factor * half_width, settings.min_area_px, hint_uv)
+            if cut:
+                warnings += (f"cut away {cut} px of parts wider than a finger (a palm, a fist)",)
+
+    cands, along = _crossings(m, settings)
+    if len(cands) < 2:
+        # The bounding box misleads on a blob; the other orientation is the paper's other curve.
+        cands2, _ = _crossings(m, settings, along="v" if along == "u" else "u")
+        if len(cands2) >= 2:
+            cands = cands2
+            warnings += ("the curve of the bounding box's orientation crossed the contour < 2 times",)
+    if len(cands) < 2:
+        return TipResult(None, empty, reason="tip not found", warnings=warnings, candidates=cands, mask=m)
+    tip = _pick(cands, d, m.shape, settings.border_px)
     r = radius(tip)
     for _ in range(settings.local_refits):
         if isinstance(r, str) or not (np.isfinite(r) and r > 0):

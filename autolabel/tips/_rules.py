@@ -140,6 +140,10 @@ class TipSettings:
         7.5 × 7.2 × 5–6.4 mm on a 19.5 mm index; 0.34 fitted the synthetic views).
     rim_radius_factor : radius of the phalanx's DIP end over its length (the built-in
         meshes: half widths 9.5 and 8 mm), for the cut radius of a corrected view.
+    max_width_factor : before the tip is sought, parts of the mask wider than this times the
+        phalanx's expected width (``2 · rim_radius_factor · length`` at the mask's depth) are
+        cut away (:func:`~autolabel.tips.without_broad_parts`): a palm or fist joined to the
+        finger otherwise bends the fitted curve and takes the tip. None keeps the mask whole.
     chord_axis_views : views whose phalanx direction, for the 3D axis of the correction, is
         measured from chord midpoints near the tip (``chord_axis``) rather than from the cut
         part's principal axis: in the rear view a finger reaching toward the camera puts its
@@ -166,6 +170,7 @@ class TipSettings:
     vertex_min_px: float | None = 4.0
     tip_radius_factor: float = 0.34
     rim_radius_factor: float = 0.41
+    max_width_factor: float | None = 2.5
     chord_axis_views: tuple[str, ...] = ("rear",)
     min_plane_angle_deg: float = 15.0
     rim_margin: float = 1.05
