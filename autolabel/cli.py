@@ -45,6 +45,7 @@ def cmd_label(args) -> int:
     from .errors import SettingsError
     from .label import label_sessions
     from .meshes import load_mesh
+    from .segment import load_segmenter
 
     mesh = None
     if args.mesh:
@@ -52,12 +53,50 @@ def cmd_label(args) -> int:
             raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
     settings, run = _label_settings(args)
+    segmenter = load_segmenter(args.segmenter) if args.segmenter else None
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
-        resume=args.resume, progress=not args.quiet, run=run,
+        resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
     )
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
           f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
+    return 0
+
+
+def cmd_segment_train(args) -> int:
+    """Run ``autolabel segment train``: train a segmenter on sessions' masks and write its model file."""
+    import dataclasses
+
+    from .errors import SettingsError
+    from .segment import TrainSettings, load_samples, save_segmenter, train_segmenter
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise SettingsError(f"{out}: exists already (use --force to overwrite it)")
+    settings = TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+    samples = load_samples(args.sessions, max_masks=args.max_masks)
+    model, rep = train_segmenter(samples, settings, seed=args.seed, progress=not args.quiet)
+    save_segmenter(model, out)
+    views = ", ".join(f"{v} {iou:.3f}" for v, iou in rep.holdout_iou_by_view.items())
+    held = (f"held-out IoU {rep.holdout_iou:.3f} over {rep.n_holdout} masks ({views})" if rep.n_holdout
+            else "no masks held out")
+    print(f"wrote {out}: trained on {rep.n_train} masks in {rep.seconds:.1f} s; {held}")
+    return 0
+
+
+def cmd_segment_apply(args) -> int:
+    """Run ``autolabel segment apply``: write a session's masks with a trained segmenter."""
+    import time
+
+    from .segment import load_segmenter, write_session_masks
+
+    model = load_segmenter(args.model)
+    t0 = time.perf_counter()
+    written = write_session_masks(model, args.session, force=args.force)
+    seconds = time.perf_counter() - t0
+    n = sum(written.values())
+    print(f"wrote {n} masks into {Path(args.session) / 'masks'} "
+          f"({', '.join(f'{v} {k}' for v, k in written.items())}; {n / seconds:.1f} view images/s)")
     return 0
 
 
@@ -157,8 +196,37 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lanes", type=int, default=1, help="chunks solved side by side (vmap); >1 pays off on a GPU")
     s.add_argument("--chunk", type=int, help="frames per chunk: one part file each, the unit that --resume keeps "
                                              "(default: LabelSettings.chunk)")
+    s.add_argument("--segmenter", metavar="MODEL",
+                   help="segmenter model file (autolabel segment train) for the sessions without masks/; "
+                        "a session with masks/ or masks.npz keeps its own masks")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_label)
+
+    s = sub.add_parser("segment", help="train a finger segmenter on masks, or write a session's masks with one",
+                       description="'segment train' reads SESSION/views/{rear,top}/ and the masks of some or all "
+                                   "frames (masks/{rear,top}/ or masks.npz) and writes a model file; 'segment apply' "
+                                   "reads a model file and SESSION/views/ and writes SESSION/masks/{rear,top}/.")
+    seg = s.add_subparsers(dest="segment_command", required=True)
+    t = seg.add_parser("train", help="train a segmenter on sessions' masks",
+                       description="Reads SESSION/views/{rear,top}/<stem>.png and the masks that exist "
+                                   "(masks/{rear,top}/<stem>.png or masks.npz); holds out runs of frames for a "
+                                   "validation IoU; writes MODEL (one .npz: weights and a JSON header).")
+    t.add_argument("sessions", nargs="+", help="session folders with masks for some or all frames")
+    t.add_argument("--out", required=True, help="model file to write (MODEL.npz)")
+    t.add_argument("--steps", type=int, help="optimiser steps (default: TrainSettings.steps)")
+    t.add_argument("--seed", type=int, default=0, help="initial weights and augmentation")
+    t.add_argument("--max-masks", type=int, help="train on at most this many masks, spread evenly over the sessions")
+    t.add_argument("--force", action="store_true", help="overwrite --out")
+    t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.set_defaults(func=cmd_segment_train)
+    t = seg.add_parser("apply", help="write a session's masks with a trained segmenter",
+                       description="Reads MODEL and SESSION/views/{rear,top}/; writes SESSION/masks/{rear,top}/"
+                                   "<stem>.png for every frame (each file atomically). Existing masks are an error "
+                                   "unless --force.")
+    t.add_argument("model", help="model file from 'autolabel segment train'")
+    t.add_argument("session", help="session folder")
+    t.add_argument("--force", action="store_true", help="overwrite existing masks")
+    t.set_defaults(func=cmd_segment_apply)
 
     s = sub.add_parser("demo", help="label the built-in synthetic session and report its accuracy",
                        description="Writes OUT/session (synthetic capture), OUT/demo.parquet (dataset), "

@@ -12,7 +12,7 @@ Failures of single frames are not errors: they are rows with ``accepted = False`
 from __future__ import annotations
 
 __all__ = [
-    "AutolabelError", "CalibrationError", "DatasetError", "ImageReadError", "MaskError", "MeshError",
+    "AutolabelError", "CalibrationError", "DatasetError", "ImageReadError", "MaskError", "MeshError", "ModelError",
     "PreprocessError", "RigError", "SessionError", "SettingsError",
 ]
 
@@ -55,3 +55,7 @@ class MeshError(AutolabelError):
 
 class DatasetError(AutolabelError):
     """A dataset that cannot be written, read or resumed; names the path."""
+
+
+class ModelError(AutolabelError):
+    """A segmenter model file that cannot be used (missing, truncated, another format); names the file."""

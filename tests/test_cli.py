@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 _CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR", str(REPO / ".jax_cache"))
 CHUNK = 4
 N_FRAMES, N_EMPTY = 6, 2
-SUBCOMMANDS = ("label", "demo", "synth", "preprocess", "calibrate", "export", "inspect")
+SUBCOMMANDS = ("label", "segment", "demo", "synth", "preprocess", "calibrate", "export", "inspect")
 
 
 def _env() -> dict:
@@ -215,6 +215,110 @@ def test_a_bug_is_not_reported_as_bad_input(monkeypatch):
     monkeypatch.setattr(preprocess, "preprocess_session", broken)
     with pytest.raises(ValueError, match="Incompatible shapes"):
         cli.main(["preprocess", "somewhere"])
+
+
+# ----------------------------------------------------------------------------- segment
+
+
+@pytest.fixture(scope="module")
+def segmenter_model(session, tmp_path_factory):
+    """``autolabel segment train SESSION --out MODEL``: 2 steps on 8 masks (a wiring check, not a model)."""
+    model = tmp_path_factory.mktemp("segment") / "finger.npz"
+    proc = _ok(autolabel("segment", "train", session.path, "--out", model, "--steps", 2, "--max-masks", 8, "--quiet"))
+    return model, proc
+
+
+def _bare_copy(session, root: Path) -> Path:
+    """The session without its masks: rig, session.json and views only."""
+    import shutil
+
+    bare = root / "bare"
+    for name in ("rig.json", "session.json"):
+        (bare / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(session.path / name, bare / name)
+    shutil.copytree(session.path / "views", bare / "views")
+    return bare
+
+
+def test_segment_train_writes_a_model_and_reports_held_out_iou(segmenter_model):
+    from autolabel.segment import MODEL_FORMAT, read_model_header
+
+    model, proc = segmenter_model
+    m = re.search(r"trained on (\d+) masks in ([0-9.]+) s; held-out IoU ([0-9.]+) over (\d+) masks", proc.stdout)
+    assert m and str(model) in proc.stdout, proc.stdout
+    assert int(m.group(1)) + int(m.group(4)) == 8
+    header = read_model_header(model)
+    assert header["format"] == MODEL_FORMAT and header["views"] == ["rear", "top"]
+    assert header["training"]["n_masks"] == int(m.group(1)) and header["training"]["settings"]["steps"] == 2
+    # An existing --out is refused before training.
+    line = _error_line(autolabel("segment", "train", model.parent, "--out", model, "--steps", 2))
+    assert str(model) in line and "--force" in line
+
+
+def test_segment_train_without_masks_exits_1(session, tmp_path):
+    bare = _bare_copy(session, tmp_path)
+    line = _error_line(autolabel("segment", "train", bare, "--out", tmp_path / "m.npz", "--steps", 2))
+    assert "no masks" in line and str(bare) in line
+    assert not (tmp_path / "m.npz").exists()
+    line = _error_line(autolabel("segment", "train", session.path, "--out", tmp_path / "m.npz", "--steps", 0))
+    assert "steps" in line
+
+
+def test_segment_apply_writes_every_frames_masks_once(session, segmenter_model, tmp_path):
+    model, _ = segmenter_model
+    bare = _bare_copy(session, tmp_path)
+    proc = _ok(autolabel("segment", "apply", model, bare))
+    n = N_FRAMES + N_EMPTY
+    assert f"wrote {2 * n} masks" in proc.stdout, proc.stdout
+    for v in ("rear", "top"):
+        files = sorted((bare / "masks" / v).glob("*.png"))
+        assert [p.stem for p in files] == list(session.stems)
+        assert cv2.imread(str(files[0]), cv2.IMREAD_GRAYSCALE).shape == (256, 256)
+    before = {p: _sha(p) for p in (bare / "masks").rglob("*.png")}
+    line = _error_line(autolabel("segment", "apply", model, bare))
+    assert str(bare / "masks" / "rear") in line and "--force" in line
+    assert {p: _sha(p) for p in (bare / "masks").rglob("*.png")} == before
+    _ok(autolabel("segment", "apply", model, bare, "--force"))
+
+
+def test_segment_apply_and_label_refuse_a_file_that_is_no_model(session, tmp_path):
+    bogus = tmp_path / "weights.npz"
+    bogus.write_text("not a model")
+    bare = _bare_copy(session, tmp_path)
+    line = _error_line(autolabel("segment", "apply", bogus, bare))
+    assert str(bogus) in line and not (bare / "masks").exists()
+    out = tmp_path / "o.parquet"
+    line = _error_line(autolabel("label", bare, "--out", out, "--segmenter", tmp_path / "missing.npz"))
+    assert str(tmp_path / "missing.npz") in line and not out.exists()
+    line = _error_line(autolabel("label", bare, "--out", out, "--segmenter", bogus))
+    assert str(bogus) in line and not out.exists()
+
+
+def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
+    import types
+
+    import jax
+
+    from autolabel import cli, label
+    from autolabel.segment import NetworkSegmenter, NetworkSettings, UNet, save_segmenter
+
+    net = UNet(5, (4, 8), key=jax.random.PRNGKey(0))
+    path = save_segmenter(NetworkSegmenter(net, NetworkSettings(32, (4, 8)), ("rear", "top")), tmp_path / "m.npz")
+    seen = {}
+
+    def fake_label_sessions(sessions, out, settings, **kw):
+        seen.update(kw, sessions=sessions)
+        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0)
+
+    monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
+    monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
+    assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--segmenter", str(path),
+                     "--quiet"]) == 0
+    seg = seen["segmenter"]
+    assert isinstance(seg, NetworkSegmenter) and seg.views == ("rear", "top")
+    assert seg(np.zeros((1, 256, 256, 3), np.uint8), "top").shape == (1, 256, 256)
+    assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]) == 0
+    assert seen["segmenter"] is None
 
 
 # ----------------------------------------------------------------------------- help

@@ -7,6 +7,12 @@ The paper segments the distal phalanx with a fine-tuned BASNet. Here any segment
 - **Any callable** with the :class:`Segmenter` signature ``(views (N, H, W, 3) uint8, view)
   -> (N, H, W) bool`` drops in; a learned model is wrapped in a few lines (see
   :class:`Segmenter`), and :func:`run_segmenter` checks what it returns.
+- **Learned**: :class:`NetworkSegmenter`, a small U-Net in equinox that
+  :func:`train_segmenter` fits on a few hundred masks (:func:`load_samples` reads them from
+  session folders), with augmentation for what changes in a capture (screen content, skin
+  tone, light, noise, compression); :func:`save_segmenter` / :func:`load_segmenter` keep it
+  in one versioned ``.npz`` file (:data:`MODEL_FORMAT`); :func:`write_session_masks` writes
+  a session's ``masks/`` with it.
 - **Built-in**: :class:`BackgroundSkinSegmenter`, a per-pixel background model fitted on
   the session's frames without a finger, weighted by a skin-colour prior. It needs a static
   background and a few frames without the finger; where that does not hold, give masks.
@@ -15,7 +21,8 @@ A mask here is the whole visible finger; :mod:`autolabel.tips` cuts it down to t
 phalanx around the detected tip. Masks are ``bool`` arrays ``(H, W)``; sizes ``(w, h)``.
 
 One concept per private module: ``_masks`` (external masks, mask checks), ``_background``
-(the built-in background/skin segmenter).
+(the built-in background/skin segmenter), ``_network`` (the U-Net, its segmenter and model
+file), ``_train`` (training data, augmentation, loss, optimiser).
 """
 
 from __future__ import annotations
@@ -32,11 +39,34 @@ from ._background import (
     skin_likelihood,
 )
 from ._masks import MASKS_DIR, MASKS_NPZ, MaskQuality, MaskWarning, check_mask, is_no_finger, load_masks
+from ._network import (
+    MODEL_FORMAT,
+    NetworkSegmenter,
+    NetworkSettings,
+    UNet,
+    load_segmenter,
+    read_model_header,
+    save_segmenter,
+    write_session_masks,
+)
+from ._train import (
+    AugmentSettings,
+    Sample,
+    TrainReport,
+    TrainSettings,
+    augment,
+    load_samples,
+    mask_iou,
+    segmentation_loss,
+    train_segmenter,
+)
 
 __all__ = [
-    "MASKS_DIR", "MASKS_NPZ", "BackgroundModel", "BackgroundSkinSegmenter", "MaskQuality", "MaskWarning", "Segmenter",
-    "check_mask", "choose_background_frames", "fit_background", "is_no_finger", "load_masks", "run_segmenter",
-    "skin_likelihood",
+    "MASKS_DIR", "MASKS_NPZ", "MODEL_FORMAT", "AugmentSettings", "BackgroundModel", "BackgroundSkinSegmenter",
+    "MaskQuality", "MaskWarning", "NetworkSegmenter", "NetworkSettings", "Sample", "Segmenter", "TrainReport",
+    "TrainSettings", "UNet", "augment", "check_mask", "choose_background_frames", "fit_background", "is_no_finger",
+    "load_masks", "load_samples", "load_segmenter", "mask_iou", "read_model_header", "run_segmenter",
+    "save_segmenter", "segmentation_loss", "skin_likelihood", "train_segmenter", "write_session_masks",
 ]
 
 

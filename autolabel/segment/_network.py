@@ -1,0 +1,445 @@
+"""A small U-Net that segments the finger, the :class:`~autolabel.segment.Segmenter` around it, and its file.
+
+The paper fine-tunes BASNet on a few hundred hand-drawn masks. Here a U-Net (Ronneberger et
+al., MICCAI 2015) of about thirty thousand parameters plays that part, small enough to train
+on two CPU cores in minutes: per level two 3 × 3 convolutions with ReLU, then 2 × 2 max
+pooling; back up by bilinear 2× upsampling, concatenation with the encoder's features of
+that scale and two convolutions; a 1 × 1 convolution gives one logit per pixel.
+
+Input: a view image ``(H, W, 3)`` ``uint8`` RGB resized to ``input_size²`` with
+``cv2.INTER_AREA`` (the same resize in training and inference), scaled to about unit range,
+plus one constant one-hot channel per view the model knows: one set of weights serves both
+mirrors and can still learn what differs between them (background, scale, lighting).
+Output: logits ``(input_size, input_size)``, upsampled bilinearly to ``(H, W)``; finger
+where the probability exceeds 0.5.
+
+A model file (:func:`save_segmenter`, format :data:`MODEL_FORMAT`) is one ``.npz`` that
+plain NumPy reads without pickle: ``header``, a JSON text (format, architecture, views,
+the training record, the weights' SHA-256), and one ``weights/<name>`` float32 array per
+parameter.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, UInt8
+
+from ..conventions import VIEWS
+from ..errors import ModelError, SessionError, SettingsError
+from ..io import atomic_write_bytes, list_images, read_rgb_stack, write_png
+from ..settings import from_dict, to_dict
+from ._masks import MASKS_DIR, MASKS_NPZ
+
+__all__ = [
+    "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "load_segmenter", "read_model_header",
+    "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
+]
+
+#: The ``format`` of the model files this version writes and reads.
+MODEL_FORMAT = "autolabel.segmenter/1"
+#: Initial logit of every pixel: log-odds of a 5 % finger share of the view.
+PRIOR_LOGIT = -2.944
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    """The U-Net's architecture.
+
+    Attributes
+    ----------
+    input_size : side (px) of the square the views are resized to. 128 keeps a finger that
+        is 25–40 px wide in a 256² view about 15 px wide: enough for its outline, at a
+        quarter of the pixels.
+    channels : feature channels per level, finest first; ``len(channels) - 1`` poolings.
+        ``(8, 16, 32)`` has about 30 k parameters and a receptive field of about 40 px at
+        ``input_size``, wider than the finger.
+    """
+
+    input_size: int = 128
+    channels: tuple[int, ...] = (8, 16, 32)
+
+    def __post_init__(self):
+        if len(self.channels) < 2 or any(c < 1 for c in self.channels):
+            raise SettingsError(f"NetworkSettings.channels: need at least two positive counts, got {self.channels}")
+        step = 2 ** (len(self.channels) - 1)
+        if self.input_size < 2 * step or self.input_size % step:
+            raise SettingsError(f"NetworkSettings.input_size: must be a multiple of {step} (one per pooling) "
+                                f"and at least {2 * step}, got {self.input_size}")
+
+
+class _Block(eqx.Module):
+    """Two 3 × 3 convolutions with ReLU: ``(c_in, h, w) -> (c_out, h, w)``."""
+
+    first: eqx.nn.Conv2d
+    second: eqx.nn.Conv2d
+
+    def __init__(self, c_in: int, c_out: int, *, key: jax.Array):
+        k1, k2 = jax.random.split(key)
+        self.first = eqx.nn.Conv2d(c_in, c_out, 3, padding=1, key=k1)
+        self.second = eqx.nn.Conv2d(c_out, c_out, 3, padding=1, key=k2)
+
+    def __call__(self, x: Float[Array, "c h w"]) -> Float[Array, "d h w"]:
+        return jax.nn.relu(self.second(jax.nn.relu(self.first(x))))
+
+
+class UNet(eqx.Module):
+    """The U-Net of the module docstring, on one image.
+
+    Parameters
+    ----------
+    in_channels : 3 colour channels plus one per view.
+    channels : :attr:`NetworkSettings.channels`.
+    key : PRNG key of the initial weights (equinox's default initialisation).
+    """
+
+    down: tuple[_Block, ...]
+    bottom: _Block
+    up: tuple[_Block, ...]
+    head: eqx.nn.Conv2d
+
+    def __init__(self, in_channels: int, channels: Sequence[int], *, key: jax.Array):
+        c = tuple(int(x) for x in channels)
+        keys = jax.random.split(key, 2 * len(c))
+        self.down = tuple(_Block(a, b, key=k) for a, b, k in zip((in_channels, *c[:-2]), c[:-1], keys, strict=False))
+        self.bottom = _Block(c[-2], c[-1], key=keys[len(c) - 1])
+        self.up = tuple(_Block(c[i + 1] + c[i], c[i], key=keys[len(c) + i]) for i in range(len(c) - 1))
+        head = eqx.nn.Conv2d(c[0], 1, 1, key=keys[-1])
+        # Start at the finger's prior instead of 0.5 everywhere (as RetinaNet does, Lin et al.
+        # 2017): the finger covers a few per cent of a view, and the first steps then learn
+        # shapes rather than the class balance.
+        self.head = eqx.tree_at(lambda conv: conv.bias, head, jnp.full_like(head.bias, PRIOR_LOGIT))
+
+    def __call__(self, x: Float[Array, "c s s"]) -> Float[Array, "s s"]:
+        """Logits ``(s, s)`` of one input ``(in_channels, s, s)``."""
+        skips = []
+        for block in self.down:
+            x = block(x)
+            skips.append(x)
+            x = eqx.nn.MaxPool2d(2, 2)(x)
+        x = self.bottom(x)
+        for block, skip in zip(reversed(self.up), reversed(skips), strict=True):
+            x = jax.image.resize(x, (x.shape[0], *skip.shape[1:]), "bilinear")
+            x = block(jnp.concatenate([x, skip], axis=0))
+        return self.head(x)[0]
+
+
+def forward(net: UNet, images: UInt8[Array, "b s s 3"], views: Float[Array, "b v"]) -> Float[Array, "b s s"]:
+    """Logits of a batch of resized views (what training differentiates and inference runs).
+
+    Parameters
+    ----------
+    net : the network.
+    images : ``(B, S, S, 3)`` ``uint8`` RGB at the network's input size.
+    views : ``(B, V)`` one-hot view of each image (the model's view order).
+
+    Returns
+    -------
+    ``(B, S, S)`` float32 logits.
+    """
+    # Centre and scale to about unit range, so the first layer's default init fits the data.
+    x = (images.astype(jnp.float32) - 127.5) / 64.0
+    planes = jnp.broadcast_to(views[:, None, None, :], (*x.shape[:3], views.shape[-1]))
+    x = jnp.concatenate([x, planes.astype(jnp.float32)], axis=-1).transpose(0, 3, 1, 2)
+    return jax.vmap(net)(x)
+
+
+@eqx.filter_jit
+def _probabilities(net: UNet, images: UInt8[Array, "b s s 3"], views: Float[Array, "b v"],
+                   out_hw: tuple[int, int]) -> Float[Array, "b h w"]:
+    logits = forward(net, images, views)
+    return jax.nn.sigmoid(jax.image.resize(logits, (logits.shape[0], *out_hw), "bilinear"))
+
+
+def resize_views(images: np.ndarray, size: int) -> np.ndarray:
+    """Resize ``(N, H, W, 3)`` ``uint8`` views to ``(N, size, size, 3)`` (``cv2.INTER_AREA``, as in training)."""
+    out = np.empty((len(images), size, size, 3), np.uint8)
+    for i, image in enumerate(images):
+        out[i] = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class NetworkSegmenter:
+    """A trained :class:`UNet` as a :class:`~autolabel.segment.Segmenter`.
+
+    ``segmenter(views (N, H, W, 3) uint8, view) -> (N, H, W) bool``: the probability
+    thresholded at 0.5, nothing more (which region is the finger is the pipeline's call).
+    Inference is jitted on batches of ``batch`` frames (the last one padded), so a session
+    compiles once per view size.
+
+    Attributes
+    ----------
+    net : the network.
+    settings : its architecture.
+    views : the view names it knows, in the order of its one-hot channels.
+    training : the record of how it was trained (JSON types; the model file's
+        ``training``): settings, seed, numbers of masks, sessions, hold-out IoU.
+    batch : frames per compiled inference call.
+    """
+
+    net: UNet
+    settings: NetworkSettings
+    views: tuple[str, ...]
+    training: Mapping[str, Any] = field(default_factory=dict)
+    batch: int = 8
+
+    def view_code(self, view: str, n: int) -> np.ndarray:
+        """``(n, V)`` one-hot rows of ``view``; :class:`~autolabel.errors.ModelError` for a view it does not know."""
+        if view not in self.views:
+            raise ModelError(f"segmenter model knows the views {list(self.views)}, not {view!r}")
+        return np.broadcast_to(np.eye(len(self.views), dtype=np.float32)[self.views.index(view)], (n, len(self.views)))
+
+    def probabilities(self, views: np.ndarray, view: str) -> np.ndarray:
+        """Finger probability per pixel.
+
+        Parameters
+        ----------
+        views : ``(N, H, W, 3)`` ``uint8`` RGB view images.
+        view : their view name.
+
+        Returns
+        -------
+        ``(N, H, W)`` float32 in [0, 1].
+        """
+        views = np.asarray(views)
+        if views.ndim != 4 or views.shape[-1] != 3 or views.dtype != np.uint8:
+            raise ValueError(f"views must be (N, H, W, 3) uint8, got {views.shape} {views.dtype}")
+        n, h, w = views.shape[:3]
+        code = self.view_code(view, self.batch)
+        small = resize_views(views, self.settings.input_size)
+        out = np.empty((n, h, w), np.float32)
+        for start in range(0, n, self.batch):
+            part = small[start:start + self.batch]
+            padded = np.zeros((self.batch, *small.shape[1:]), np.uint8)
+            padded[: len(part)] = part
+            prob = _probabilities(self.net, jnp.asarray(padded), jnp.asarray(code), (h, w))
+            out[start:start + len(part)] = np.asarray(prob)[: len(part)]
+        return out
+
+    def __call__(self, views: np.ndarray, view: str) -> np.ndarray:
+        """``(N, H, W)`` bool masks of ``(N, H, W, 3)`` uint8 views: probability > 0.5."""
+        return self.probabilities(views, view) > 0.5
+
+
+# ----------------------------------------------------------------------------- model files
+
+
+def _named_weights(net: UNet) -> list[tuple[str, np.ndarray]]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(net)
+    return [(jax.tree_util.keystr(path, simple=True, separator="/"), np.asarray(leaf, np.float32))
+            for path, leaf in leaves]
+
+
+def weights_sha256(net: UNet) -> str:
+    """SHA-256 (hex) of the weights: each parameter's name, shape and little-endian float32 bytes, in order."""
+    h = hashlib.sha256()
+    for name, array in _named_weights(net):
+        h.update(f"{name}:{array.shape}\n".encode())
+        h.update(np.ascontiguousarray(array, "<f4").tobytes())
+    return h.hexdigest()
+
+
+def save_segmenter(model: NetworkSegmenter, path: str | os.PathLike) -> Path:
+    """Write a model file (module docstring), atomically.
+
+    Parameters
+    ----------
+    model : the segmenter.
+    path : the file to write (conventionally ``.npz``); its folder is created.
+
+    Returns
+    -------
+    The path written.
+    """
+    from .. import __version__
+
+    weights = _named_weights(model.net)
+    header = {
+        "format": MODEL_FORMAT,
+        "architecture": to_dict(model.settings),
+        "views": list(model.views),
+        "training": to_dict(dict(model.training)),
+        "weights": {"sha256": weights_sha256(model.net), "parameters": int(sum(a.size for _, a in weights))},
+        "autolabel_version": __version__,
+    }
+    members: dict[str, Any] = {"header": np.array(json.dumps(header, indent=1))}
+    members.update({f"weights/{n}": a for n, a in weights})
+    buffer = io.BytesIO()
+    np.savez(buffer, **members)
+    path = Path(path)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
+
+
+def _read_archive(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read the header and the arrays of a model file; :class:`ModelError` for anything that is not one."""
+    if not path.is_file():
+        raise ModelError(f"{path}: segmenter model file not found")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ModelError(f"{path}: not a segmenter model file (a single array, not an npz archive)")
+            if "header" not in data.files:
+                raise ModelError(f"{path}: not a segmenter model file (no 'header' in the archive)")
+            text = data["header"]
+            arrays = {name: data[name] for name in data.files if name != "header"}
+    except ModelError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise ModelError(f"{path}: not a readable segmenter model file ({type(e).__name__}: {e})") from None
+    if text.ndim != 0 or text.dtype.kind != "U":
+        raise ModelError(f"{path}: 'header' is not a text (got {text.dtype} {text.shape})")
+    try:
+        header = json.loads(str(text))
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: 'header' is not valid JSON ({e})") from None
+    if not isinstance(header, dict):
+        raise ModelError(f"{path}: 'header' is not a JSON object")
+    return header, arrays
+
+
+def read_model_header(path: str | os.PathLike) -> dict:
+    """Read the JSON header of a model file, its format checked.
+
+    Raises
+    ------
+    ModelError
+        Naming the file: missing, not an npz archive, truncated, no header, or another
+        format or version than :data:`MODEL_FORMAT`.
+    """
+    path = Path(path)
+    header, _ = _read_archive(path)
+    _check_format(path, header)
+    return header
+
+
+def _check_format(path: Path, header: dict) -> None:
+    fmt = header.get("format")
+    if fmt != MODEL_FORMAT:
+        kind = "another version of the" if str(fmt).startswith("autolabel.segmenter/") else "not a"
+        raise ModelError(f"{path}: {kind} segmenter model format (format {fmt!r}; this autolabel reads "
+                         f"{MODEL_FORMAT!r})")
+
+
+def load_segmenter(path: str | os.PathLike, batch: int = 8) -> NetworkSegmenter:
+    """Read a model file written by :func:`save_segmenter`.
+
+    Parameters
+    ----------
+    path : the model file.
+    batch : frames per compiled inference call (:attr:`NetworkSegmenter.batch`).
+
+    Returns
+    -------
+    :class:`NetworkSegmenter`.
+
+    Raises
+    ------
+    ModelError
+        Naming the file and what is wrong: missing, not an npz archive, truncated, no
+        header, another format or version, a bad architecture, missing or misshapen
+        weights, or weights that do not match the header's hash.
+    """
+    path = Path(path)
+    header, arrays = _read_archive(path)
+    _check_format(path, header)
+    try:
+        settings = from_dict(NetworkSettings, header.get("architecture", {}), f"{path}: architecture")
+    except SettingsError as e:
+        raise ModelError(str(e)) from None
+    views = header.get("views")
+    if not isinstance(views, list) or not views or not all(isinstance(v, str) for v in views):
+        raise ModelError(f"{path}: 'views' must be a non-empty list of view names, got {views!r}")
+    training = header.get("training", {})
+    if not isinstance(training, dict):
+        raise ModelError(f"{path}: 'training' must be a JSON object, got {type(training).__name__}")
+    shapes = eqx.filter_eval_shape(UNet, 3 + len(views), settings.channels, key=jax.random.PRNGKey(0))
+    paths, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+    leaves = []
+    for key_path, spec in paths:
+        name = "weights/" + jax.tree_util.keystr(key_path, simple=True, separator="/")
+        if name not in arrays:
+            raise ModelError(f"{path}: weight {name!r} missing (the architecture {to_dict(settings)} needs it)")
+        if arrays[name].shape != spec.shape:
+            raise ModelError(f"{path}: weight {name!r} has shape {arrays[name].shape}, the architecture needs "
+                             f"{spec.shape}")
+        leaves.append(jnp.asarray(arrays[name], jnp.float32))
+    net = jax.tree_util.tree_unflatten(treedef, leaves)
+    want = header.get("weights", {}).get("sha256") if isinstance(header.get("weights"), dict) else None
+    if want != weights_sha256(net):
+        raise ModelError(f"{path}: the weights do not match the header's SHA-256 (corrupt or edited file)")
+    return NetworkSegmenter(net, settings, tuple(views), training, batch)
+
+
+# ----------------------------------------------------------------------------- sessions
+
+
+def write_session_masks(segmenter, session_dir: str | os.PathLike, views: Sequence[str] = VIEWS,
+                        force: bool = False, chunk: int = 32) -> dict[str, int]:
+    """Segment every frame of a session and write ``SESSION/masks/<view>/<stem>.png``.
+
+    Parameters
+    ----------
+    segmenter : any :class:`~autolabel.segment.Segmenter` (a :class:`NetworkSegmenter`).
+    session_dir : the session folder, with ``views/<view>/`` images.
+    views : the views to segment.
+    force : overwrite masks already there (else they are an error, before anything is written).
+    chunk : frames read and segmented at a time (bounds memory).
+
+    Returns
+    -------
+    ``{view: masks written}``.
+
+    Raises
+    ------
+    SessionError
+        Naming the folder: no view images, masks already there without ``force``, or a
+        ``masks.npz`` (the session would have two sources of masks).
+    ModelError
+        When a :class:`NetworkSegmenter` does not know one of ``views``.
+
+    All of these are raised before any mask is written.
+    """
+    from . import run_segmenter
+
+    session = Path(session_dir)
+    if isinstance(segmenter, NetworkSegmenter):
+        for v in views:
+            segmenter.view_code(v, 1)
+    if (session / MASKS_NPZ).is_file():
+        raise SessionError(f"{session / MASKS_NPZ}: the session has masks already; move it away to write "
+                           f"{MASKS_DIR}/ instead (a session keeps one source of masks)")
+    files = {v: list_images(session / "views" / v) for v in views}
+    for v in views:
+        if not files[v]:
+            raise SessionError(f"{session / 'views' / v}: no view images to segment")
+        existing = list_images(session / MASKS_DIR / v)
+        if existing and not force:
+            raise SessionError(f"{session / MASKS_DIR / v}: {len(existing)} masks exist already (use --force to "
+                               "overwrite them)")
+    written = {}
+    for v in views:
+        stems = list(files[v])
+        for start in range(0, len(stems), chunk):
+            part = stems[start:start + chunk]
+            images = read_rgb_stack(files[v][s] for s in part)
+            for stem, mask in zip(part, run_segmenter(segmenter, images, v), strict=True):
+                write_png(session / MASKS_DIR / v / f"{stem}.png", mask)
+        written[v] = len(stems)
+    return written
+
