@@ -229,7 +229,7 @@ def segmenter_model(session, tmp_path_factory):
 
 
 def _bare_copy(session, root: Path) -> Path:
-    """The session without its masks: rig, session.json and views only."""
+    """Copy the session without its masks: rig, session.json and views only."""
     import shutil
 
     bare = root / "bare"

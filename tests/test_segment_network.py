@@ -212,7 +212,7 @@ def test_a_truncated_file_is_refused_at_any_length(tmp_path):
 
 
 def _blobs(size=96, seed=0):
-    """An image whose mask is its own thresholded red channel: bright blobs on a dark ground."""
+    """Draw bright blobs on a dark ground: an image whose mask is its own thresholded red channel."""
     rng = np.random.default_rng(seed)
     image = np.full((size, size, 3), 30, np.uint8)
     for _ in range(4):
@@ -331,7 +331,8 @@ def test_write_session_masks_writes_every_frame_and_refuses_to_overwrite(session
     for v in ("rear", "top"):
         (target / "views" / v).mkdir(parents=True)
         for stem in session.stems[:3]:
-            (target / "views" / v / f"{stem}.png").write_bytes((session.path / "views" / v / f"{stem}.png").read_bytes())
+            name = f"views/{v}/{stem}.png"
+            (target / name).write_bytes((session.path / name).read_bytes())
 
     def half(views, view):
         masks = np.zeros(views.shape[:3], bool)

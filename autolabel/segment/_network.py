@@ -46,8 +46,8 @@ from ..settings import from_dict, to_dict
 from ._masks import MASKS_DIR, MASKS_NPZ
 
 __all__ = [
-    "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "load_segmenter", "read_model_header",
-    "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
+    "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "load_segmenter",
+    "read_model_header", "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
 ]
 
 #: The ``format`` of the model files this version writes and reads.
@@ -122,7 +122,7 @@ class UNet(eqx.Module):
         # Start at the finger's prior instead of 0.5 everywhere (as RetinaNet does, Lin et al.
         # 2017): the finger covers a few per cent of a view, and the first steps then learn
         # shapes rather than the class balance.
-        self.head = eqx.tree_at(lambda conv: conv.bias, head, jnp.full_like(head.bias, PRIOR_LOGIT))
+        self.head = eqx.tree_at(lambda conv: conv.bias, head, jnp.full((1, 1, 1), PRIOR_LOGIT))
 
     def __call__(self, x: Float[Array, "c s s"]) -> Float[Array, "s s"]:
         """Logits ``(s, s)`` of one input ``(in_channels, s, s)``."""

@@ -209,10 +209,13 @@ def load_samples(sessions: Sequence[str | os.PathLike], views: Sequence[str] = V
     ------
     SessionError, MaskError
         Naming the file: no masks at all, a mask without its view image, a mask whose size
-        differs from its view's.
+        differs from its view's, two sessions of the same folder name.
     """
     if max_masks is not None and max_masks < 1:
         raise SettingsError(f"max_masks must be at least 1, got {max_masks}")
+    names = [Path(p).name for p in sessions]
+    if len(set(names)) != len(names):
+        raise SessionError(f"two sessions share a folder name (frames are told apart by it): {names}")
     keys, masks, images = [], {}, {}
     for session in map(Path, sessions):
         if not session.is_dir():
