@@ -15,7 +15,14 @@ import numpy as np
 
 from ..geometry import depth_at_plane, depth_of, pixel_rays, triangulate
 from ._curves import (
-    _axis_toward, _fit_points, _transitions, clean_mask, curve_crossings, disc_cut, fit_curve, without_broad_parts,
+    _axis_toward,
+    _fit_points,
+    _transitions,
+    clean_mask,
+    curve_crossings,
+    disc_cut,
+    fit_curve,
+    without_broad_parts,
 )
 from ._rules import TipSettings, direction_vector
 from ._vertex import _stack_uv, correct_vertices
