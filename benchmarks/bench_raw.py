@@ -3,17 +3,27 @@
 Sessions come from :func:`autolabel.synth.make_raw_session`: raw phone-camera frames holding
 both mirror views (no ``views/``, no ``masks/``), in several scenes: ``flat`` (the easy
 case), ``flat-noisy`` (the same with sensor noise σ 6, unlisted no-finger frames and the
-finger leaving the view), ``desk`` (a wooden desk, the rest of the hand, a shadow) and
+finger leaving the view), ``desk`` (a wooden desk, the rest of the hand, a shadow),
 ``cluttered`` (changing app content, other fingers, unlisted no-finger frames in the middle,
-a long press, noise, JPEG, motion blur); both hands, thumb and index. Each is labelled with
-``autolabel.label.label_sessions`` from its frames alone, with the segmenter(s) asked for.
+a long press, noise, JPEG, motion blur) and ``photoreal`` (the cluttered scene path traced
+by Mitsuba 3: shading, soft shadows, a glossy screen; needs the ``photoreal`` extra); both
+hands, thumb and index. All sessions are labelled together with
+``autolabel.label.label_sessions``, from their frames alone, once per segmenter:
+
+- ``built-in``: the background/skin segmenter, fitted on each session's own frames;
+- ``learned``: a U-Net trained on ``--masks`` true masks (default 50) of *other* raw
+  sessions (other seeds and motion, the desk and cluttered scenes, every hand and digit);
+- ``self-trained``: one round of :func:`autolabel.selftrain.self_train` from the learned
+  model on the benchmark's own sessions (their good labels become pseudo-masks; no true
+  mask), then labelled again.
 
 Columns: the segmenter's mask IoU against the true full-finger masks (finger frames, both
 views), the share of finger frames accepted, the accepted labels' tip error (median, p95),
 accepted labels more than 5 mm off, no-finger frames accepted (both must be 0), and
-seconds per frame of the whole labelling (preprocessing included).
+seconds per frame of the whole labelling (preprocessing and segmentation included).
 
-    python benchmarks/bench_raw.py [--frames 36] [--scenes flat,desk] [--combos right-index]
+    python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
+                                   [--segmenters built-in,learned,self-trained] [--masks 50]
 """
 
 from __future__ import annotations
@@ -32,25 +42,58 @@ import numpy as np
 from autolabel import synth
 from autolabel.conventions import VIEWS
 from autolabel.datasets import load
+from autolabel.errors import SessionError
+from autolabel.io import write_png
 from autolabel.label import LabelSettings, label_sessions
+from autolabel.segment import Sample, TrainSettings, load_samples, train_segmenter
+from autolabel.selftrain import SelfTrainSettings, self_train
 from autolabel.session import MaskSource, open_session
 
 BAD_MM = 5.0
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
+SEGMENTERS = ("built-in", "learned", "self-trained")
 
 
 def scenes() -> dict[str, synth.RawScene]:
-    """Return the benchmark's scenes: the presets, and the issue's noisy flat case."""
+    """Return the benchmark's scenes: the presets, the issue's noisy flat case, and the photoreal one."""
     out = dict(synth.SCENES)
     out["flat-noisy"] = dataclasses.replace(
         synth.SCENES["flat"], noise_sigma=6.0, leading_empty=3, list_no_finger=False, leave_frames=10, jpeg_quality=85)
-    return {k: out[k] for k in ("flat", "flat-noisy", "desk", "cluttered")}
+    out["photoreal"] = synth.SCENES["cluttered"]
+    return {k: out[k] for k in ("flat", "flat-noisy", "desk", "cluttered", "photoreal")}
 
 
-def mask_iou(session_path: Path, truth) -> float:
-    """Mean IoU of the session's segmenter masks with the true full-finger masks (finger frames)."""
+def make_sessions(chosen: dict, combos, n: int, seed: int, size: int, tmp: Path, spp: int) -> dict[str, object]:
+    """Write every (scene, hand, digit) session; return ``{name: truth}``."""
+    out = {}
+    for scene_name, scene in chosen.items():
+        photoreal = synth.PhotorealSettings(spp=spp) if scene_name == "photoreal" else None
+        for hand, digit in combos:
+            name = f"{scene_name}_{hand}_{digit}"
+            out[name] = synth.make_raw_session(tmp / name, hand, digit, "tap", n, scene, seed=seed, view_size=size,
+                                               photoreal=photoreal)
+    return out
+
+
+def training_sessions(n_masks: int, size: int, tmp: Path) -> list[Sample]:
+    """``n_masks`` true masks of raw sessions the benchmark does not label (other seeds, the drag motion)."""
+    paths = []
+    for k, (hand, digit) in enumerate(COMBOS):
+        for scene_name in ("desk", "cluttered"):
+            truth = synth.make_raw_session(tmp / f"train_{scene_name}_{hand}_{digit}", hand, digit, "drag", 48,
+                                           synth.SCENES[scene_name], seed=1000 + k, view_size=size)
+            open_session(truth.path)  # cuts the views out of the raw frames
+            for j, v in enumerate(VIEWS):
+                for i, stem in enumerate(truth.stems):
+                    write_png(truth.path / "masks" / v / f"{stem}.png", truth.full_mask[i, j].astype(np.uint8) * 255)
+            paths.append(truth.path)
+    return load_samples(paths, max_masks=n_masks)
+
+
+def mask_iou(session_path: Path, truth, segmenter) -> float:
+    """Mean IoU of the segmenter's masks with the true full-finger masks (finger frames)."""
     s = open_session(session_path)
-    masks, _ = MaskSource(s).masks(s.stems)
+    masks, _ = MaskSource(s, segmenter).masks(s.stems)
     ious = []
     for i, stem in enumerate(s.stems):
         if truth.no_finger[i]:
@@ -63,52 +106,98 @@ def mask_iou(session_path: Path, truth) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
-def run(scene_name: str, scene: synth.RawScene, hand: str, digit: str, n: int, seed: int, tmp: Path) -> dict:
-    name = f"{scene_name}_{hand}_{digit}"
-    truth = synth.make_raw_session(tmp / name, hand, digit, "tap", n, scene, seed=seed)
-    out = tmp / f"{name}.parquet"
+def score(dataset: Path, truths: dict, segmenter, seconds: float) -> list[dict]:
+    """One row per session of a dataset labelled from all of them."""
+    d = load(dataset)
+    rows = []
+    for name, truth in truths.items():
+        mine = d["session"] == name
+        idx = np.array([truth.stems.index(f) for f in d["frame"][mine]])
+        acc = d["accepted"][mine].astype(bool)
+        finger = ~truth.no_finger[idx]
+        err = np.linalg.norm(d["tip"][mine] - truth.tip[idx], axis=1)
+        good = acc & finger
+        rows.append(dict(
+            session=name, iou=mask_iou(truth.path, truth, segmenter), accepted=good.sum() / max(finger.sum(), 1),
+            med=np.median(err[good]) if good.any() else np.nan,
+            p95=np.percentile(err[good], 95) if good.any() else np.nan,
+            bad=int(np.sum(good & (err > BAD_MM))), empty=int(np.sum(acc & ~finger)), n_empty=int((~finger).sum()),
+            spf=seconds / len(d["frame"]),
+        ))
+    return rows
+
+
+def print_rows(title: str, rows: list[dict]) -> None:
+    print(f"\n{title}")
+    print(f"{'session':28s} {'mask IoU':>8s} {'accepted':>9s} {'median':>7s} {'p95':>6s} {'>5 mm':>6s} "
+          f"{'empty acc.':>10s} {'s/frame':>8s}")
+    for r in rows:
+        print(f"{r['session']:28s} {r['iou']:8.3f} {r['accepted']:9.1%} {r['med']:7.2f} {r['p95']:6.2f} "
+              f"{r['bad']:6d} {r['empty']:>4d} of {r['n_empty']:<3d} {r['spf']:8.2f}")
+    bad, empty = sum(r["bad"] for r in rows), sum(r["empty"] for r in rows)
+    print(f"all sessions: {bad} labels > {BAD_MM} mm accepted, {empty} no-finger frames accepted (targets: 0, 0)",
+          flush=True)
+
+
+def labelled(truths: dict, out: Path, segmenter) -> tuple[Path, float]:
     t0 = time.perf_counter()
-    label_sessions([truth.path], out, LabelSettings(), progress=False)
-    seconds = time.perf_counter() - t0
-    d = load(out)
-    idx = np.array([truth.stems.index(f) for f in d["frame"]])
-    acc = d["accepted"].astype(bool)
-    finger = ~truth.no_finger[idx]
-    err = np.linalg.norm(d["tip"] - truth.tip[idx], axis=1)
-    good = acc & finger
-    return dict(
-        session=name, iou=mask_iou(truth.path, truth), accepted=good.sum() / max(finger.sum(), 1),
-        med=np.median(err[good]) if good.any() else np.nan, p95=np.percentile(err[good], 95) if good.any() else np.nan,
-        bad=int(np.sum(good & (err > BAD_MM))), empty=int(np.sum(acc & ~finger)), n_empty=int((~finger).sum()),
-        spf=seconds / len(idx),
-    )
+    label_sessions([t.path for t in truths.values()], out, LabelSettings(), segmenter=segmenter)
+    return out, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48, help="frames a session (cluttered needs at least 48)")
-    ap.add_argument("--scenes", default=",".join(scenes()))
+    ap.add_argument("--scenes", default="flat,flat-noisy,desk,cluttered",
+                    help=f"of {','.join(scenes())} (photoreal needs the photoreal extra)")
     ap.add_argument("--combos", default=",".join(f"{h}-{d}" for h, d in COMBOS))
+    ap.add_argument("--segmenters", default=",".join(SEGMENTERS))
+    ap.add_argument("--masks", type=int, default=50, help="true masks the learned segmenter trains on")
+    ap.add_argument("--steps", type=int, default=TrainSettings().steps, help="its training steps")
+    ap.add_argument("--size", type=int, default=256, help="view size in px")
+    ap.add_argument("--spp", type=int, default=32, help="photoreal samples per pixel")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     combos = [tuple(c.split("-")) for c in args.combos.split(",")]
     chosen = {k: v for k, v in scenes().items() if k in args.scenes.split(",")}
+    wanted = args.segmenters.split(",")
+    if unknown := set(wanted) - set(SEGMENTERS):
+        ap.error(f"unknown segmenters {sorted(unknown)}; choose from {SEGMENTERS}")
     tmp = Path(tempfile.mkdtemp(prefix="bench_raw_"))
-    print(f"jax {jax.__version__} on {jax.devices()[0]}; {args.frames} frames a session; bad = more than {BAD_MM} mm")
-    head = f"{'session':28s} {'mask IoU':>8s} {'accepted':>9s} {'median':>7s} {'p95':>6s} {'>5 mm':>6s} " \
-           f"{'empty acc.':>10s} {'s/frame':>8s}"
-    print(head)
-    rows = []
-    for scene_name, scene in chosen.items():
-        for hand, digit in combos:
-            r = run(scene_name, scene, hand, digit, args.frames, args.seed, tmp)
-            rows.append(r)
-            print(f"{r['session']:28s} {r['iou']:8.3f} {r['accepted']:9.1%} {r['med']:7.2f} {r['p95']:6.2f} "
-                  f"{r['bad']:6d} {r['empty']:>4d} of {r['n_empty']:<3d} {r['spf']:8.2f}", flush=True)
-    bad, empty = sum(r["bad"] for r in rows), sum(r["empty"] for r in rows)
-    print(f"\nall sessions: {bad} labels > {BAD_MM} mm accepted, {empty} no-finger frames accepted (targets: 0, 0)")
+    print(f"jax {jax.__version__} on {jax.devices()[0]}; {args.frames} frames a session, views {args.size} px; "
+          f"bad = more than {BAD_MM} mm")
+    t0 = time.perf_counter()
+    truths = make_sessions(chosen, combos, args.frames, args.seed, args.size, tmp, args.spp)
+    print(f"{len(truths)} sessions drawn in {time.perf_counter() - t0:.0f} s", flush=True)
+    if "built-in" in wanted:
+        print_rows("built-in segmenter", _pass(truths, tmp / "builtin.parquet", None))
+    if "learned" in wanted or "self-trained" in wanted:
+        train = dataclasses.replace(TrainSettings(), steps=args.steps)
+        samples = training_sessions(args.masks, args.size, tmp / "train")
+        model, report = train_segmenter(samples, train, seed=args.seed)
+        print(f"\nU-Net {train.network} trained on {len(samples)} true masks of 8 other sessions: "
+              f"{report.seconds:.0f} s, held-out IoU {report.holdout_iou:.3f}")
+        if "learned" in wanted:
+            print_rows(f"learned segmenter ({len(samples)} masks)", _pass(truths, tmp / "learned.parquet", model))
+        if "self-trained" in wanted:
+            t1 = time.perf_counter()
+            try:
+                tuned, rounds = self_train([t.path for t in truths.values()], tmp / "self",
+                                           segmenter=model, settings=SelfTrainSettings(train=train), seed=args.seed)
+            except SessionError as e:
+                print(f"\nself-training: {e}")
+                return 1
+            r = rounds[0]
+            print(f"\nself-training round: {r.accepted} of {r.frames} frames accepted with the learned model, "
+                  f"{r.samples} pseudo-masks, held-out IoU {r.holdout_iou:.3f}, {time.perf_counter() - t1:.0f} s")
+            print_rows("after one round of self-training", _pass(truths, tmp / "selftrained.parquet", tuned))
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
+
+
+def _pass(truths: dict, out: Path, segmenter) -> list[dict]:
+    dataset, seconds = labelled(truths, out, segmenter)
+    return score(dataset, truths, segmenter, seconds)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,151 @@
+"""Self-training: a segmenter taught by the session's own good labels, so few or no masks are needed.
+
+One round: label the sessions with the segmenter at hand (the built-in one, or a trained
+model); keep the frames whose labels passed every check with high silhouette agreement in
+both views; make pseudo-masks from them — the fitted mesh's silhouette where the finger was
+fitted (the distal phalanx, cut out by the tip's disc), the segmenter's own mask elsewhere
+(the rest of the finger, which the fit does not explain); train a segmenter on those
+pseudo-masks. The next round labels with it. Every step is seeded: the same sessions and
+settings give the same model.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .conventions import VIEWS
+from .datasets import load
+from .datasets._reader import dataset_root, read_mask
+from .errors import SessionError
+from .label import LabelSettings, RunSettings, label_sessions
+from .meshes import builtin
+from .report import fitted_silhouette
+from .segment import NetworkSegmenter, Sample, TrainSettings, train_segmenter
+from .session import MaskSource, open_session
+
+__all__ = ["RoundReport", "SelfTrainSettings", "pseudo_masks", "self_train"]
+
+
+@dataclass(frozen=True)
+class SelfTrainSettings:
+    """How self-training chooses its pseudo-masks and trains on them.
+
+    Attributes
+    ----------
+    rounds : label, choose, train: this many times.
+    min_iou : a frame becomes a pseudo-mask only where its fitted silhouette agrees with the
+        refined mask at least this well in both views (beyond being accepted).
+    max_frames : at most this many frames per session (evenly spread), bounding training time.
+    train : the segmenter's training.
+    """
+
+    rounds: int = 1
+    min_iou: float = 0.75
+    max_frames: int = 350
+    train: TrainSettings = TrainSettings()
+
+
+@dataclass(frozen=True)
+class RoundReport:
+    """One round: its dataset, how many frames were accepted and taken, and the training's report."""
+
+    dataset: Path
+    accepted: int
+    frames: int
+    samples: int
+    holdout_iou: float
+    seconds: float
+
+
+def pseudo_masks(dataset, segmenter: Callable | None = None, settings: SelfTrainSettings = SelfTrainSettings(),
+                 sessions: Sequence | None = None) -> list[Sample]:
+    """Pseudo-masks of a labelled dataset's good frames (module docstring), as training samples.
+
+    Parameters
+    ----------
+    dataset : a dataset written by :func:`autolabel.label.label_sessions`.
+    segmenter : the segmenter that labelled it (its masks fill in the rest of the finger);
+        None: the built-in one.
+    settings : which frames are taken.
+    sessions : the session folders (default: those the dataset names).
+    """
+    d = load(dataset, accepted_only=True)
+    root = dataset_root(dataset)
+    good = (d["iou_rear"] >= settings.min_iou) & (d["iou_top"] >= settings.min_iou)
+    folders = {Path(str(p)).name: Path(str(p)) for p in d["session_path"]}
+    for s in sessions or []:
+        folders[Path(s).name] = Path(s)
+    samples: list[Sample] = []
+    for name, folder in sorted(folders.items()):
+        rows = np.flatnonzero(good & (d["session"] == name))
+        if len(rows) > settings.max_frames:
+            rows = rows[np.linspace(0, len(rows) - 1, settings.max_frames).round().astype(int)]
+        if not len(rows):
+            continue
+        session = open_session(folder, preprocess=False)
+        mesh = builtin(session.digit)
+        stems = [str(d["frame"][i]) for i in rows]
+        inputs = MaskSource(session, segmenter).read(stems)
+        for i, stem in zip(rows, stems, strict=True):
+            R, t = d["rotation"][i].astype(np.float64), d["translation"][i].astype(np.float64)
+            for v in VIEWS:
+                if stem in inputs.problems or stem not in inputs.images[v]:
+                    continue
+                fitted = fitted_silhouette(session.rig[v], mesh, R, t) >= 0.5
+                refined = read_mask(root / str(d[f"mask_{v}"][i])).astype(bool)
+                rest = inputs.masks[v][stem] & ~refined  # the finger beyond the tip's disc
+                samples.append(Sample(inputs.images[v][stem], fitted | rest, v, name, stem))
+    return samples
+
+
+def self_train(
+    sessions: Sequence, work_dir, segmenter: Callable | None = None, settings: SelfTrainSettings = SelfTrainSettings(),
+    label_settings: LabelSettings = LabelSettings(), run: RunSettings = RunSettings(), seed: int = 0,
+    progress: bool = False,
+) -> tuple[NetworkSegmenter, list[RoundReport]]:
+    """Train a segmenter on the sessions' own good labels, ``settings.rounds`` times (module docstring).
+
+    Parameters
+    ----------
+    sessions : session folders without ``masks/`` (a session with masks is labelled with them).
+    work_dir : where each round's dataset goes (``round<k>.parquet``; replaced).
+    segmenter : the first round's segmenter (default the built-in one).
+    settings, label_settings, run : self-training, labelling, and execution settings.
+    seed : seeds the training (round ``k`` trains with ``seed + k``).
+    progress : print the labelling's progress.
+
+    Returns
+    -------
+    (segmenter, rounds) : the last round's segmenter and a report per round.
+
+    Raises
+    ------
+    SessionError
+        when a round has no frame good enough to learn from.
+    """
+    import time
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    reports: list[RoundReport] = []
+    current = segmenter
+    for k in range(settings.rounds):
+        t0 = time.perf_counter()
+        out = work / f"round{k}.parquet"
+        shutil.rmtree(out, ignore_errors=True)
+        rep = label_sessions(sessions, out, label_settings, segmenter=current, progress=progress, run=run)
+        samples = pseudo_masks(out, current, settings, sessions)
+        if not samples:
+            raise SessionError(f"{out}: round {k} accepted no frame good enough to learn from "
+                               f"(IoU ≥ {settings.min_iou} in both views): give some masks to start from")
+        model, report = train_segmenter(samples, settings.train, seed + k)
+        reports.append(RoundReport(out, rep.accepted, rep.frames, len(samples), report.holdout_iou,
+                                   time.perf_counter() - t0))
+        current = model
+    assert isinstance(current, NetworkSegmenter)
+    return current, reports
