@@ -3,7 +3,9 @@
 Errors in the input (an :class:`~autolabel.errors.AutolabelError`: a bad rig, a missing
 file, an existing output; or the file system's own) print one line naming the file and exit
 with status 1; usage errors exit with status 2 (argparse). Anything else is a bug and keeps
-its traceback.
+its traceback. Every command takes ``-q/--quiet`` (no progress bars or informational
+messages), ``-v`` (``-vv``) or ``--log-level`` (what is logged, to stderr), before or after
+the command's name; warnings are log records.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def _enable_compilation_cache() -> None:
@@ -24,42 +27,62 @@ def _enable_compilation_cache() -> None:
 
 
 def _label_settings(args):
-    import dataclasses
-
+    """Return the run's settings: defaults (or --settings-from), then --config, then the options given."""
+    from .config import resolve
     from .errors import SettingsError
-    from .fit import SolverSettings
-    from .label import LabelSettings, RunSettings
+    from .label import RunSettings
 
-    defaults = LabelSettings()
-    chunk = args.chunk if args.chunk is not None else defaults.chunk
-    if chunk < 1:
-        raise SettingsError(f"--chunk must be at least 1, got {chunk}")
-    if args.lanes < 1:
-        raise SettingsError(f"--lanes must be at least 1, got {args.lanes}")
-    fit = dataclasses.replace(defaults.fit, solver=SolverSettings(method=args.solver))
-    return dataclasses.replace(defaults, fit=fit, chunk=chunk), RunSettings(lanes=args.lanes)
+    for flag, value in (("--chunk", args.chunk), ("--lanes", args.lanes), ("--jobs", args.jobs)):
+        if value is not None and value < 1:
+            raise SettingsError(f"{flag} must be at least 1, got {value}")
+    label: dict = {}
+    if args.chunk is not None:
+        label["chunk"] = args.chunk
+    if args.solver is not None:
+        label["fit"] = {"solver": {"method": args.solver}}
+    given = {"lanes": args.lanes, "jobs": args.jobs, "device": args.device}
+    run: dict = {k: v for k, v in given.items() if v is not None}
+    if args.ray is not None:
+        run.update(backend="ray", address=args.ray or None)
+    if args.continue_on_error:
+        run["continue_on_error"] = True
+    # On the command line, the default is a worker per core.
+    return resolve(args.config, args.settings_from, label, run, RunSettings(jobs=None))
 
 
 def cmd_label(args) -> int:
-    """Run ``autolabel label``: label sessions into a dataset."""
+    """Run ``autolabel label``: label sessions into a dataset (or write the run's configuration)."""
+    from .config import config_toml
     from .errors import SettingsError
     from .label import label_sessions
     from .meshes import load_mesh
     from .segment import load_segmenter
 
+    if not args.print_config and not (args.sessions and args.out):
+        args.parser.error("the following arguments are required: sessions, --out")  # exits with status 2
+    settings, run = _label_settings(args)
+    if args.print_config:
+        sys.stdout.write(config_toml(settings, run))
+        return 0
     mesh = None
     if args.mesh:
         if args.tip_vertex is None:
             raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
-    settings, run = _label_settings(args)
     segmenter = load_segmenter(args.segmenter) if args.segmenter else None
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
         resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
     )
+    workers = f" on {rep.workers} workers" if rep.workers > 1 else ""
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
-          f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
+          f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s{workers}")
+    if rep.failures:
+        print(f"autolabel label: {len(rep.failures)} of {len(args.sessions)} sessions failed "
+              f"({', '.join(rep.failures)}); the others are labelled:", file=sys.stderr)
+        for name, error in rep.failures.items():
+            print(f"  {name}: {error}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -122,9 +145,14 @@ def cmd_synth(args) -> int:
 
 def cmd_preprocess(args) -> int:
     """Run ``autolabel preprocess``: cut the views out of a session's raw frames."""
+    from ._progress import CountProgress
     from .preprocess import preprocess_session
 
-    rep = preprocess_session(args.session, args.rig)
+    bar = CountProgress(f"preprocess {Path(args.session).name}", enabled=not args.quiet)
+    try:
+        rep = preprocess_session(args.session, args.rig, progress=bar)
+    finally:
+        bar.close()
     print(f"{args.session}: {len(rep.written)} frames written, {rep.skipped} already there, "
           f"{len(rep.failures)} unreadable")
     for f in rep.failures:
@@ -178,31 +206,52 @@ def cmd_inspect(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``autolabel`` argument parser, one sub-command per ``cmd_*`` function."""
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="autolabel", description="3D fingertip labels from two-mirror phone footage.")
+    p.add_argument("--version", action="version", version=f"autolabel {__version__}")
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an input error (also: environment AUTOLABEL_DEBUG=1)")
+    _add_common_options(p, top=True)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("label", help="label sessions into a dataset",
                        description="Reads SESSION/rig.json, session.json, frames/ or views/{rear,top}/, optional "
                                    "masks/{rear,top}/; writes DATASET.parquet/ (one part file per finished chunk, "
                                    "refined masks under _masks/). Crash-safe; --resume continues.")
-    s.add_argument("sessions", nargs="+", help="session folders")
-    s.add_argument("--out", required=True, help="dataset directory to write (DATASET.parquet)")
+    s.add_argument("sessions", nargs="*", help="session folders")
+    s.add_argument("--out", help="dataset directory to write (DATASET.parquet)")
     s.add_argument("--mesh", help="phalanx mesh file (PLY/OBJ/STL/GLB) instead of the built-in one")
     s.add_argument("--tip-vertex", type=int, help="index of the tip vertex of --mesh")
     s.add_argument("--hand", choices=("left", "right"), help="override session.json")
     s.add_argument("--digit", choices=("thumb", "index"), help="override session.json")
     s.add_argument("--resume", action="store_true", help="continue an interrupted run into --out")
-    s.add_argument("--solver", default="lm", choices=("lm", "gn", "bfgs", "gd"))
-    s.add_argument("--lanes", type=int, default=1, help="chunks solved side by side (vmap); >1 pays off on a GPU")
+    s.add_argument("--config", metavar="RUN.toml",
+                   help="settings file: [label] (what decides the labels) and [run] (how the run executes); "
+                        "the options below override it (see --print-config)")
+    s.add_argument("--print-config", action="store_true",
+                   help="write the run's settings as a configuration file to stdout (every setting, its value, "
+                        "what it does) and exit")
+    s.add_argument("--settings-from", metavar="DATASET",
+                   help="start from the label settings stored in DATASET (rerun a dataset's labelling)")
+    s.add_argument("--solver", choices=("lm", "gn", "bfgs", "gd"), help="pose solver (default: lm)")
     s.add_argument("--chunk", type=int, help="frames per chunk: one part file each, the unit that --resume keeps "
                                              "(default: LabelSettings.chunk)")
+    s.add_argument("--jobs", type=int, help="worker processes (default: one per core; 1: this process), or "
+                                            "Ray actors with --ray (default: one per GPU, else per CPU)")
+    s.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="label on a Ray cluster, one actor per worker (ADDRESS: 'auto', HOST:6379 or "
+                        "ray://HOST:10001; none: $RAY_ADDRESS, else a Ray instance on this machine). The sessions "
+                        "must be readable at the same paths on every node; this process writes the dataset")
+    s.add_argument("--device", choices=("cpu", "gpu"), help="where the fits run (default: JAX's default)")
+    s.add_argument("--lanes", type=int, help="chunks solved side by side (vmap); >1 pays off on a GPU")
+    s.add_argument("--continue-on-error", action="store_true",
+                   help="a session whose input cannot be used is reported and the others are labelled "
+                        "(the exit status is 1 at the end)")
     s.add_argument("--segmenter", metavar="MODEL",
                    help="segmenter model file (autolabel segment train) for the sessions without masks/; "
                         "a session with masks/ or masks.npz keeps its own masks")
-    s.add_argument("--quiet", action="store_true", help="no progress output")
-    s.set_defaults(func=cmd_label)
+    s.set_defaults(func=cmd_label, parser=s)
 
     s = sub.add_parser("segment", help="train a finger segmenter on masks, or write a session's masks with one",
                        description="'segment train' reads SESSION/views/{rear,top}/ and the masks of some or all "
@@ -219,7 +268,6 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="initial weights and augmentation")
     t.add_argument("--max-masks", type=int, help="train on at most this many masks, spread evenly over the sessions")
     t.add_argument("--force", action="store_true", help="overwrite --out")
-    t.add_argument("--quiet", action="store_true", help="no progress output")
     t.set_defaults(func=cmd_segment_train)
     t = seg.add_parser("apply", help="write a session's masks with a trained segmenter",
                        description="Reads MODEL and SESSION/views/{rear,top}/; writes SESSION/masks/{rear,top}/"
@@ -236,7 +284,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="autolabel-demo")
     s.add_argument("--frames", type=int, default=48)
     s.add_argument("--clean", action="store_true", help="masks without segmentation noise")
-    s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("synth", help="write a synthetic session with ground truth",
@@ -283,30 +330,70 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", help="comma-separated frame stems (default: the worst fits)")
     s.add_argument("--worst", type=int, default=12)
     s.set_defaults(func=cmd_inspect)
+    for command in _subcommands(p):
+        _add_common_options(command)
     return p
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """Every sub-command's parser, nested ones (``segment train``) included."""
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command in action.choices.values():
+                out += [command, *_subcommands(command)]
+    return out
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def _add_common_options(parser: argparse.ArgumentParser, top: bool = False) -> None:
+    """``-q``, ``-v`` and ``--log-level``: on the program (with defaults) and on each command (without)."""
+    kw: dict[str, Any] = {} if top else {"default": argparse.SUPPRESS}
+    if "--quiet" not in parser._option_string_actions:
+        parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars or informational messages "
+                                                                       "(results and warnings still show)", **kw)
+    count: dict[str, Any] = {"default": 0} if top else kw
+    parser.add_argument("-v", "--verbose", action="count", help="say more: -v what happens, -vv debugging detail",
+                        **count)
+    parser.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS,
+                        help="the least important log records shown (default: warning)", **kw)
+
+
+def _log_level(args) -> str:
+    if args.log_level:
+        return args.log_level
+    if args.verbose:
+        return "info" if args.verbose == 1 else "debug"
+    return "warning"
 
 
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``) and return the exit status."""
+    from ._progress import console_logging
     from .errors import AutolabelError, DatasetError
+    from .parallel import WorkerError
 
     args = build_parser().parse_args(argv)
-    _enable_compilation_cache()
-    try:
-        return args.func(args)
-    except (AutolabelError, OSError) as e:
-        if args.debug or os.environ.get("AUTOLABEL_DEBUG", "") not in ("", "0"):
-            raise
-        hint = ""
-        out = getattr(args, "out", None)
-        kept = out is not None and (Path(out) / "_manifest.json").is_file()
-        if args.command == "label" and kept and not isinstance(e, DatasetError):
-            hint = f" (the chunks finished so far are kept in {out}: fix the input and rerun with --resume)"
-        print(f"autolabel {args.command}: error: {e}{hint}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"autolabel {args.command}: interrupted; finished chunks are kept (rerun with --resume)", file=sys.stderr)
-        return 130
+    with console_logging(_log_level(args)):
+        _enable_compilation_cache()
+        try:
+            return args.func(args)
+        except (AutolabelError, OSError, WorkerError) as e:
+            if args.debug or os.environ.get("AUTOLABEL_DEBUG", "") not in ("", "0"):
+                raise
+            hint = ""
+            out = getattr(args, "out", None)
+            kept = out is not None and (Path(out) / "_manifest.json").is_file()
+            if args.command == "label" and kept and not isinstance(e, (DatasetError, WorkerError)):
+                hint = f" (the chunks finished so far are kept in {out}: fix the input and rerun with --resume)"
+            print(f"autolabel {args.command}: error: {e}{hint}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print(f"autolabel {args.command}: interrupted; finished chunks are kept (rerun with --resume)",
+                  file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ Chunks are written as they finish; ``resume=True`` skips the finished ones.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,10 +28,10 @@ import numpy as np
 
 from . import __version__
 from . import settings as _settings
-from ._progress import Progress, StageTimes
+from ._progress import CountProgress, StageTimes, progress_bar
 from .conventions import VIEWS
 from .datasets import DatasetWriter, make_row, mesh_metadata
-from .errors import SessionError, SettingsError
+from .errors import AutolabelError, SessionError, SettingsError
 from .fit import FitSettings, FrameTargets, result_name
 from .init import InitSettings
 from .losses import FitProblem
@@ -44,9 +45,11 @@ from .tips import TipSettings
 from .track import FittedFrames, SessionFits, fit_frames
 
 __all__ = [
-    "FrameProblem", "LabelReport", "LabelSettings", "RunSettings", "frame_problem", "judged_rows", "label_chunk",
-    "label_sessions",
+    "ChunkLabeller", "ChunkResult", "FrameProblem", "LabelJob", "LabelReport", "LabelSettings", "RunSettings",
+    "frame_problem", "judged_rows", "label_chunk", "label_sessions",
 ]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -97,13 +100,45 @@ class RunSettings:
     Attributes
     ----------
     lanes : fit runs solved side by side under ``vmap`` (pays off on a GPU).
+    jobs : workers: processes of this machine, or Ray actors with ``backend="ray"``.
+        ``None``: one per core here (one in all where JAX runs on a GPU), one per GPU of a
+        Ray cluster that has GPUs, else one per ``threads`` CPUs of it. ``1`` labels in this
+        process. More workers than there are sessions, or pieces of long sessions worth
+        splitting, are not started.
+    threads : compute threads of each worker (XLA's and OpenCV's thread pools; a Ray
+        actor's ``num_cpus``). ``None``: the cores shared out among the workers here, one
+        per Ray actor.
+    device : ``"cpu"`` or ``"gpu"``: where the fits run; ``None``: JAX's default (Ray
+        actors take a GPU each where the cluster has GPUs).
+    backend : ``"local"`` (this machine) or ``"ray"`` (a Ray cluster, :mod:`autolabel.parallel`).
+    address : the Ray cluster (``"auto"``, ``"HOST:6379"``, ``"ray://HOST:10001"``);
+        ``None``: ``RAY_ADDRESS``, else a Ray instance started on this machine.
+    retries : workers lost during a run (killed, out of memory, a node gone) that are
+        replaced, their unfinished chunks redone, before the run gives up.
+    continue_on_error : a session whose input cannot be used is reported (the report's
+        ``failures``) and the others are labelled; by default the run stops at it.
     """
 
     lanes: int = 1
+    jobs: int | None = 1
+    threads: int | None = None
+    device: str | None = None
+    backend: str = "local"
+    address: str | None = None
+    retries: int = 2
+    continue_on_error: bool = False
 
     def __post_init__(self):
-        if self.lanes < 1:
-            raise SettingsError(f"lanes must be at least 1, got {self.lanes}")
+        for name in ("lanes", "jobs", "threads"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise SettingsError(f"{name} must be at least 1, got {value}")
+        if self.retries < 0:
+            raise SettingsError(f"retries must be >= 0, got {self.retries}")
+        if self.device not in (None, "cpu", "gpu"):
+            raise SettingsError(f"device must be 'cpu' or 'gpu', got {self.device!r}")
+        if self.backend not in ("local", "ray"):
+            raise SettingsError(f"backend must be 'local' or 'ray', got {self.backend!r}")
 
 
 def label_chunk(
@@ -193,7 +228,11 @@ class LabelReport:
     seconds : the run's wall-clock time.
     stage_seconds : where that time went: ``open`` (sessions, preprocessing), ``masks``
         (reading views and masks, segmenting), ``tips``, ``targets`` (targets and starts),
-        ``fit``, ``measure``, ``judge`` and ``write``.
+        ``fit``, ``measure``, ``judge`` and ``write``; summed over the workers.
+    failures : ``{session: error}`` for the sessions that could not be labelled (whole or
+        in part) under ``RunSettings.continue_on_error``; the dataset then says it is
+        incomplete.
+    workers : the processes or actors that labelled (1: this process).
     """
 
     out: Path
@@ -202,6 +241,93 @@ class LabelReport:
     skipped_chunks: int
     seconds: float
     stage_seconds: Mapping[str, float] = field(default_factory=dict)
+    failures: Mapping[str, str] = field(default_factory=dict)
+    workers: int = 1
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    """Everything a worker needs to label any chunk of a run; sent once to each worker.
+
+    Attributes
+    ----------
+    sessions : the opened sessions (a chunk names its session by index).
+    meshes : the phalanx of each digit.
+    settings : what decides the labels.
+    segmenter : for the sessions without masks (``None``: the built-in one).
+    lanes : :attr:`RunSettings.lanes`.
+    """
+
+    sessions: tuple[Session, ...]
+    meshes: Mapping[str, Mesh]
+    settings: LabelSettings
+    segmenter: Callable | None = None
+    lanes: int = 1
+
+    def chunks(self, session: int) -> int:
+        """How many chunks session ``session`` has."""
+        return -(-len(self.sessions[session].stems) // self.settings.chunk)
+
+    def chunk_frames(self, session: int, chunk: int) -> int:
+        """How many frames chunk ``chunk`` of session ``session`` holds."""
+        n, size = len(self.sessions[session].stems), self.settings.chunk
+        return min(size, n - chunk * size)
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """The rows of one chunk, as a worker hands them to the process that writes the dataset.
+
+    Attributes
+    ----------
+    session, chunk : which chunk (the session's index in the :class:`LabelJob`).
+    rows : :func:`autolabel.datasets.make_row` rows, one per frame of the chunk.
+    refined : ``{stem: [refined mask per view]}`` of the fitted frames.
+    stage_seconds : the worker's seconds per stage for this chunk.
+    """
+
+    session: int
+    chunk: int
+    rows: list[dict]
+    refined: Mapping[str, Any]
+    stage_seconds: Mapping[str, float]
+
+
+class ChunkLabeller:
+    """Labels the chunks of a :class:`LabelJob` one at a time, as one worker does.
+
+    Chunks are labelled as :func:`label_sessions` defines them: each with
+    ``LabelSettings.context`` frames either side, its fits those of the session's runs
+    (:class:`~autolabel.track.SessionFits`), so that a chunk's rows do not depend on which
+    worker labels it, nor on what that worker labelled before. The fits of the session
+    last labelled are kept for its next chunk (whose context overlaps them); call chunks
+    of a session in order to reuse them.
+    """
+
+    def __init__(self, job: LabelJob):
+        self.job = job
+        self.times = StageTimes()
+        self._session: int | None = None
+        self._fits: SessionFits | None = None
+
+    def label(self, session: int, chunk: int) -> ChunkResult:
+        """Label chunk ``chunk`` of the job's session ``session``."""
+        job, before = self.job, dict(self.times.seconds)
+        s, st = job.sessions[session], job.settings
+        if self._fits is None or self._session != session:
+            self._fits, self._session = None, None  # let the last session's go first
+            with self.times("masks"):
+                source = MaskSource(s, job.segmenter)
+            self._fits = SessionFits(s, source, job.meshes[s.digit], st, job.lanes, self.times)
+            self._session = session
+        n = len(s.stems)
+        start, end = chunk * st.chunk, min((chunk + 1) * st.chunk, n)
+        lo, hi = max(0, start - st.context), min(n, end + st.context)
+        track = self._fits.frames(lo, hi)
+        with self.times("judge"):
+            rows, refined = judged_rows(s, track, lo, job.meshes[s.digit], st, slice(start - lo, end - lo))
+        spent = {k: v - before.get(k, 0.0) for k, v in self.times.seconds.items()}
+        return ChunkResult(session, chunk, rows, refined, spent)
 
 
 def label_sessions(
@@ -210,6 +336,12 @@ def label_sessions(
     progress: bool = True, run: RunSettings = RunSettings(),
 ) -> LabelReport:
     """Label every frame of ``sessions`` into the dataset directory ``out``.
+
+    Chunks are labelled by ``run.jobs`` workers (this process, processes of this machine or
+    Ray actors: :mod:`autolabel.parallel`) and written by this process alone, each as it
+    arrives; the rows are the same whoever labels them. With ``jobs`` other than 1, a script
+    that calls this must guard its own work with ``if __name__ == "__main__":`` (worker
+    processes are spawned, and import the script).
 
     Parameters
     ----------
@@ -220,16 +352,30 @@ def label_sessions(
     hand, digit : override ``session.json``.
     resume : continue an interrupted run, skipping its finished chunks.
     segmenter : a :class:`~autolabel.segment.Segmenter` for sessions without masks.
-    progress : print progress to stderr.
+    progress : show progress on stderr (preprocessing, then the frames labelled).
     run : how the run executes (:class:`RunSettings`; not stored, never blocks a resume).
+
+    Raises
+    ------
+    AutolabelError
+        for input that cannot be used (naming the file), unless ``run.continue_on_error``:
+        the session is then listed in the report's ``failures``.
+    autolabel.parallel.WorkerError
+        when more workers are lost than ``run.retries`` replaces; the chunks written so far
+        are kept (resume the run).
     """
+    from .parallel import label_chunks
+
     t0 = time.perf_counter()
     times = StageTimes()
+    failures: dict[str, str] = {}
     with times("open"):
-        opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
+        opened = _open_sessions(sessions, hand, digit, progress, failures if run.continue_on_error else None)
     names = [s.name for s in opened]
     if len(set(names)) != len(names):
         raise SessionError(f"two sessions share a folder name: {names}")
+    if not opened:
+        return LabelReport(Path(out), 0, 0, 0, time.perf_counter() - t0, dict(times.seconds), failures)
     meshes = {s.digit: mesh if mesh is not None else builtin(s.digit) for s in opened}
     metadata = {
         "settings": settings.to_json(),
@@ -237,39 +383,64 @@ def label_sessions(
         "rig": {s.name: s.rig.to_json() for s in opened},
         "version": __version__,
     }
+    job = LabelJob(tuple(opened), meshes, settings, segmenter, run.lanes)
     writer = DatasetWriter(out, metadata, resume=resume)
-    bar = Progress(sum(len(s.stems) for s in opened)) if progress else None
-    accepted = frames = skipped = 0
+    accepted = frames = 0
+    chunks = [(i, c) for i in range(len(opened)) for c in range(job.chunks(i))]
+    pending = [(i, c) for i, c in chunks if not writer.is_done(opened[i].name, c)]
+    done = sum(job.chunk_frames(i, c) for i, c in chunks) - sum(job.chunk_frames(i, c) for i, c in pending)
+    bar = progress_bar(sum(len(s.stems) for s in opened), initial=done, desc="label", enabled=progress)
+    logger.info("%s: %d sessions, %d of %d chunks to label", out, len(opened), len(pending), len(chunks))
+    workers = 1
     try:
-        for s in opened:
-            fits = None
-            n = len(s.stems)
-            for c, start in enumerate(range(0, n, settings.chunk)):
-                end = min(start + settings.chunk, n)
-                if writer.is_done(s.name, c):
-                    skipped += 1
-                    if bar:
-                        bar.skip(end - start)
-                    continue
-                fits = fits or SessionFits(s, MaskSource(s, segmenter), meshes[s.digit], settings, run.lanes, times)
-                lo, hi = max(0, start - settings.context), min(n, end + settings.context)
-                track = fits.frames(lo, hi)
-                with times("judge"):
-                    rows, refined = judged_rows(s, track, lo, meshes[s.digit], settings, slice(start - lo, end - lo))
+        with label_chunks(job, pending, run, failures) as labelled:
+            workers = labelled.workers
+            for result in labelled:
+                s = opened[result.session]
+                times.add(result.stage_seconds)
                 with times("write"):
-                    for row in rows:
-                        for j, v in enumerate(VIEWS):
-                            if row["frame"] in refined:
-                                row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
-                    writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
-                frames += len(rows)
-                accepted += sum(bool(r["accepted"]) for r in rows)
-                if bar:
-                    bar.update(end - start, f"{s.name}: {accepted}/{frames} accepted")
-        writer.finish()
+                    _write_chunk(writer, s, result)
+                frames += len(result.rows)
+                accepted += sum(bool(r["accepted"]) for r in result.rows)
+                bar.set_postfix_str(f"{s.name}: {accepted}/{frames} accepted", refresh=False)
+                bar.update(job.chunk_frames(result.session, result.chunk))
+        if not failures:
+            writer.finish()
     finally:
         writer.close()
-    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0, dict(times.seconds))
+        bar.close()
+    return LabelReport(Path(out), frames, accepted, len(chunks) - len(pending), time.perf_counter() - t0,
+                       dict(times.seconds), failures, workers)
+
+
+def _open_sessions(sessions: Sequence, hand, digit, progress: bool, failures: dict | None) -> list[Session]:
+    """Open (and preprocess) the sessions; with ``failures``, record the ones that cannot be used and go on."""
+    opened = []
+    for s in sessions:
+        if isinstance(s, Session):
+            opened.append(s)
+            continue
+        bar = CountProgress(f"preprocess {Path(s).name}", progress)
+        try:
+            opened.append(open_session(s, hand, digit, progress=bar))
+        except AutolabelError as e:
+            if failures is None:
+                raise
+            failures[Path(s).name] = str(e)
+            logger.error("%s", e)
+        finally:
+            bar.close()
+    return opened
+
+
+def _write_chunk(writer: DatasetWriter, session: Session, result: ChunkResult) -> None:
+    """Write a chunk's refined masks, then its part file (the one writer of the dataset)."""
+    for row in result.rows:
+        masks = result.refined.get(row["frame"])
+        if masks:
+            for j, v in enumerate(VIEWS):
+                row[f"mask_{v}"] = writer.write_mask(session.name, v, row["frame"], masks[j])
+    writer.write_chunk(session.name, result.chunk, result.rows, metadata={"rig": {session.name: session.rig.to_json()}})
 
 
 @dataclass

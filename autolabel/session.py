@@ -57,7 +57,8 @@ class Session:
     bad_frames: Mapping[str, str] = field(default_factory=dict)
 
 
-def open_session(path, hand: str | None = None, digit: str | None = None, preprocess: bool = True) -> Session:
+def open_session(path, hand: str | None = None, digit: str | None = None, preprocess: bool = True,
+                 progress: Callable[[int, int | None], None] | None = None) -> Session:
     """Validate a session folder; cut raw ``frames/`` into ``views/``, completing what is missing.
 
     Parameters
@@ -67,6 +68,8 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     preprocess : run :func:`~autolabel.preprocess.preprocess_session` on raw ``frames/``. It
         skips the frames whose views are already written, so an interrupted preprocessing
         is completed here, and frames it cannot use become :attr:`Session.bad_frames`.
+    progress : called as ``progress(frames_done, total)`` while preprocessing
+        (:func:`~autolabel.preprocess.preprocess_session`).
 
     Raises
     ------
@@ -92,7 +95,7 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     bad: dict[str, str] = {}
     if preprocess and frames_dir.exists():
         failures: list[FrameError] = []
-        preprocess_session(path, rig, on_error=failures.append)
+        preprocess_session(path, rig, progress=progress, on_error=failures.append)
         bad = {f.stem: str(f) for f in failures if f.stem is not None}
     stems = {}
     for v in VIEWS:

@@ -114,7 +114,5 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str | None = None) -
     kwargs = {name: _convert(value, hints.get(name, Any), f"{where}.{name}") for name, value in data.items()}
     try:
         return cls(**kwargs)
-    except SettingsError:
-        raise
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError) as e:  # SettingsError included: say where
         raise SettingsError(f"{where}: {e}") from None

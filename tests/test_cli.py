@@ -308,7 +308,8 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
 
     def fake_label_sessions(sessions, out, settings, **kw):
         seen.update(kw, sessions=sessions)
-        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0)
+        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0, failures={},
+                                     workers=1)
 
     monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
     monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
