@@ -100,6 +100,30 @@ def cmd_segment_apply(args) -> int:
     return 0
 
 
+def cmd_segment_self_train(args) -> int:
+    """Run ``autolabel segment self-train``: train a segmenter on the sessions' own good labels."""
+    import dataclasses
+
+    from .errors import SettingsError
+    from .segment import TrainSettings, load_segmenter, save_segmenter
+    from .selftrain import SelfTrainSettings, self_train
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise SettingsError(f"{out}: exists already (use --force to overwrite it)")
+    train = TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=train)
+    start = load_segmenter(args.segmenter) if args.segmenter else None
+    work = Path(args.work) if args.work else out.with_name(out.stem + "-rounds")
+    model, rounds = self_train(args.sessions, work, start, settings, seed=args.seed, progress=not args.quiet)
+    save_segmenter(model, out)
+    for k, r in enumerate(rounds):
+        print(f"round {k}: {r.accepted} of {r.frames} frames accepted, {r.samples} pseudo-masks, "
+              f"held-out IoU {r.holdout_iou:.3f}, {r.seconds:.0f} s ({r.dataset})")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """Run ``autolabel demo``: label the built-in synthetic session and print its accuracy."""
     from .demo import run_demo
@@ -229,6 +253,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("session", help="session folder")
     t.add_argument("--force", action="store_true", help="overwrite existing masks")
     t.set_defaults(func=cmd_segment_apply)
+    t = seg.add_parser("self-train", help="train a segmenter on the sessions' own good labels (no masks needed)",
+                       description="Each round labels the sessions (with the built-in segmenter, or --segmenter, "
+                                   "then the last round's model), renders the fitted meshes of the accepted frames "
+                                   "whose silhouettes agree with the masks (IoU >= --min-iou in both views) as "
+                                   "pseudo-masks, and trains a segmenter on them. Writes MODEL and each round's "
+                                   "dataset (WORK/round<k>.parquet).")
+    t.add_argument("sessions", nargs="+", help="session folders")
+    t.add_argument("--out", required=True, help="model file to write (MODEL.npz)")
+    t.add_argument("--segmenter", metavar="MODEL", help="the first round's segmenter (default: the built-in one)")
+    t.add_argument("--rounds", type=int, default=1, help="label-and-train rounds")
+    t.add_argument("--min-iou", type=float, default=0.75, help="silhouette agreement a pseudo-mask needs")
+    t.add_argument("--steps", type=int, help="optimiser steps per round (default: TrainSettings.steps)")
+    t.add_argument("--work", help="folder for the rounds' datasets (default: next to --out)")
+    t.add_argument("--seed", type=int, default=0, help="training seed (round k uses seed + k)")
+    t.add_argument("--force", action="store_true", help="overwrite --out")
+    t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.set_defaults(func=cmd_segment_self_train)
 
     s = sub.add_parser("demo", help="label the built-in synthetic session and report its accuracy",
                        description="Writes OUT/session (synthetic capture), OUT/demo.parquet (dataset), "

@@ -21,7 +21,7 @@ import numpy as np
 from .conventions import VIEWS
 from .datasets import load
 from .datasets._reader import dataset_root, read_mask
-from .errors import SessionError
+from .errors import SessionError, SettingsError
 from .label import LabelSettings, RunSettings, label_sessions
 from .meshes import builtin
 from .report import fitted_silhouette
@@ -48,6 +48,12 @@ class SelfTrainSettings:
     min_iou: float = 0.75
     max_frames: int = 350
     train: TrainSettings = TrainSettings()
+
+    def __post_init__(self):
+        if self.rounds < 1 or self.max_frames < 1:
+            raise SettingsError(f"rounds and max_frames must be at least 1, got {self.rounds} and {self.max_frames}")
+        if not 0.0 <= self.min_iou <= 1.0:
+            raise SettingsError(f"min_iou must be in [0, 1], got {self.min_iou}")
 
 
 @dataclass(frozen=True)

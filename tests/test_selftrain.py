@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from autolabel import synth
+from autolabel.cli import main
 from autolabel.conventions import VIEWS
 from autolabel.datasets import load
-from autolabel.errors import SessionError
+from autolabel.errors import SessionError, SettingsError
 from autolabel.label import label_sessions
 from autolabel.segment import NetworkSegmenter, NetworkSettings, TrainSettings, mask_iou
 from autolabel.selftrain import SelfTrainSettings, pseudo_masks, self_train
@@ -51,7 +52,7 @@ def test_pseudo_masks_are_the_finger(labelled):
     assert np.median(ious) >= 0.85, ious
     # A stricter silhouette agreement takes fewer frames; an impossible one takes none.
     assert len(pseudo_masks(out, settings=SelfTrainSettings(min_iou=0.9))) <= len(samples)
-    assert pseudo_masks(out, settings=SelfTrainSettings(min_iou=1.01)) == []
+    assert pseudo_masks(out, settings=SelfTrainSettings(min_iou=1.0)) == []
 
 
 def test_self_train_round(labelled, tmp_path):
@@ -64,4 +65,17 @@ def test_self_train_round(labelled, tmp_path):
     assert 0 < r.accepted <= r.frames == len(truth.stems)
     assert r.samples == len(pseudo_masks(r.dataset))
     with pytest.raises(SessionError, match="round0.parquet"):
-        self_train([truth.path], tmp_path / "none", settings=SelfTrainSettings(min_iou=1.01, train=TINY))
+        self_train([truth.path], tmp_path / "none", settings=SelfTrainSettings(min_iou=1.0, train=TINY))
+
+
+def test_self_train_command(labelled, tmp_path, capsys):
+    truth, _ = labelled
+    model = tmp_path / "model.npz"
+    argv = ["segment", "self-train", str(truth.path), "--out", str(model), "--steps", "2", "--quiet"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert model.exists() and "round 0:" in out and "pseudo-masks" in out
+    assert (tmp_path / "model-rounds" / "round0.parquet").exists()
+    assert main(argv) == 1 and "exists already" in capsys.readouterr().err  # no silent overwrite
+    with pytest.raises(SettingsError, match="min_iou"):
+        SelfTrainSettings(min_iou=1.5)
