@@ -25,7 +25,8 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "quality_reasons"]
+__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "isolated_fits", "neighbour_jumps",
+           "quality_reasons"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class QualitySettings:
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
     max_ray_gap_mm: float = 10.0
+    unconfirmed_neighbours: int = 2
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -120,6 +122,22 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
         after = tips[idx[k + 1]] if k + 1 < len(idx) else None
         d = [np.linalg.norm(tips[i] - x) for x in (before, after) if x is not None]
         out[i] = min(d) if d else 0.0
+    return out
+
+
+def isolated_fits(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
+    """Per frame, its fitted neighbours within ``half_window`` frames when none of them passed, else 0.
+
+    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames.
+    """
+    fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
+    n = len(fitted)
+    out = np.zeros(n, int)
+    for i in range(n):
+        lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
+        near = np.r_[lo:i, i + 1:hi]
+        if not passed[near].any():
+            out[i] = int(fitted[near].sum())
     return out
 
 
@@ -233,6 +251,15 @@ def judge_track(
         worst = over[np.argmax(z[over])]
         reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
         use[worst] = False
+    # A fit that passes where every fitted neighbour failed agrees with nothing around it: the
+    # front end that failed next door is likely wrong here too, only less visibly.
+    k = quality.trend_half_window
+    failed_around = isolated_fits(fitted, use, k)
+    if quality.unconfirmed_neighbours > 0:
+        for i in np.flatnonzero(use & (failed_around >= quality.unconfirmed_neighbours)):
+            reasons[i].append(f"unconfirmed: its {failed_around[i]} fitted neighbours within {k} frames all failed "
+                              "their checks")
+    use &= np.array([not r for r in reasons], bool)
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)
     sigma = smooth.sigma_factor * noise_sigma(tips, use)

@@ -100,3 +100,30 @@ def test_ghosts_and_disagreeing_views_are_rejected():
     skin[7] = (0.1, 0.05)
     v = judge_track(track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0), skin=skin)
     assert not v.accepted[7] and "not skin" in v.reasons[7][0] and v.accepted[np.arange(30) != 7].all()
+
+
+def test_a_fit_passing_among_failures_is_unconfirmed():
+    # Frames 0-19 fitted; the front end failed on 5-19 (disagreeing views) except at 12 and
+    # at 19, whose fits pass their own checks: nothing around them agrees, so both go.
+    t = np.arange(20, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    gaps = np.full(20, 1.0)
+    gaps[5:] = 14.0
+    gaps[[12, 19]] = 1.0
+    ious, errs = np.full((20, 2), 0.9), np.full((20, 2), 1.0)
+    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
+    assert v.accepted[:5].all() and not v.accepted[5:].any()
+    assert v.reasons[12] == ["unconfirmed: its 10 fitted neighbours within 5 frames all failed their checks"]
+    assert v.reasons[19][0].startswith("unconfirmed: its 5 fitted")
+    # Beside an accepted run, a passing fit is confirmed; with the check off, nothing changes.
+    gaps[4:6] = 1.0
+    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
+    assert v.accepted[:6].all() and not v.accepted[12]
+    off = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, QualitySettings(unconfirmed_neighbours=0),
+                      ray_gap_mm=gaps)
+    assert off.accepted[[12, 19]].all()
+    # A lone frame, or one whose only fitted neighbour failed, has too little to go on: it passes.
+    one = judge_track(track[:1], np.ones(1, bool), [""], ious[:1], errs[:1])
+    assert one.accepted.all()
+    two = judge_track(track[:2], np.ones(2, bool), [""] * 2, ious[:2], errs[:2], ray_gap_mm=np.array([14.0, 1.0]))
+    assert two.accepted.tolist() == [False, True]
