@@ -5,14 +5,15 @@ both mirror views (no ``views/``, no ``masks/``), in several scenes: ``flat`` (t
 case), ``flat-noisy`` (the same with sensor noise σ 6, unlisted no-finger frames and the
 finger leaving the view), ``desk`` (a wooden desk, the rest of the hand, a shadow),
 ``cluttered`` (changing app content, other fingers, unlisted no-finger frames in the middle,
-a long press, noise, JPEG, motion blur) and ``photoreal`` (the cluttered scene path traced
-by Mitsuba 3: shading, soft shadows, a glossy screen; needs the ``photoreal`` extra); both
+a long press, noise, JPEG, motion blur) and ``photoreal`` (the cluttered scene's events in
+24 frames, path traced by Mitsuba 3: shading, soft shadows, a glossy screen; needs the
+``photoreal`` extra, and ~15 s a frame on 2 cores at 16 samples per pixel); both
 hands, thumb and index. All sessions are labelled together with
 ``autolabel.label.label_sessions``, from their frames alone, once per segmenter:
 
 - ``built-in``: the background/skin segmenter, fitted on each session's own frames;
 - ``learned``: a U-Net trained on ``--masks`` true masks (default 50) of *other* raw
-  sessions (other seeds and motion, the desk and cluttered scenes, every hand and digit);
+  sessions (other seeds, the drag motion, every hand and digit, in ``--train-scenes``);
 - ``self-trained``: one round of :func:`autolabel.selftrain.self_train` from the learned
   model on the benchmark's own sessions (their good labels become pseudo-masks; no true
   mask), then labelled again.
@@ -24,6 +25,7 @@ seconds per frame of the whole labelling (preprocessing and segmentation include
 
     python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
                                    [--segmenters built-in,learned,self-trained] [--masks 50]
+    python benchmarks/bench_raw.py --scenes photoreal --train-scenes photoreal --frames 24 --train-frames 12
 """
 
 from __future__ import annotations
@@ -59,29 +61,31 @@ def scenes() -> dict[str, synth.RawScene]:
     out = dict(synth.SCENES)
     out["flat-noisy"] = dataclasses.replace(
         synth.SCENES["flat"], noise_sigma=6.0, leading_empty=3, list_no_finger=False, leave_frames=10, jpeg_quality=85)
-    out["photoreal"] = synth.SCENES["cluttered"]
+    # The cluttered scene's events in fewer frames: path tracing takes seconds a frame.
+    out["photoreal"] = dataclasses.replace(synth.SCENES["cluttered"], leading_empty=2, middle_empty=2,
+                                           trailing_empty=2, dwell_frames=4, leave_frames=6)
     return {k: out[k] for k in ("flat", "flat-noisy", "desk", "cluttered", "photoreal")}
 
 
-def make_sessions(chosen: dict, combos, n: int, seed: int, size: int, tmp: Path, spp: int) -> dict[str, object]:
+def draw(path: Path, scene_name: str, hand: str, digit: str, motion: str, n: int, seed: int, size: int, spp: int):
+    """One raw session of a :func:`scenes` scene (path traced for ``photoreal``)."""
+    photoreal = synth.PhotorealSettings(spp=spp) if scene_name == "photoreal" else None
+    return synth.make_raw_session(path, hand, digit, motion, n, scenes()[scene_name], seed=seed, view_size=size,
+                                  photoreal=photoreal)
+
+
+def make_sessions(names, combos, n: int, seed: int, size: int, tmp: Path, spp: int) -> dict[str, object]:
     """Write every (scene, hand, digit) session; return ``{name: truth}``."""
-    out = {}
-    for scene_name, scene in chosen.items():
-        photoreal = synth.PhotorealSettings(spp=spp) if scene_name == "photoreal" else None
-        for hand, digit in combos:
-            name = f"{scene_name}_{hand}_{digit}"
-            out[name] = synth.make_raw_session(tmp / name, hand, digit, "tap", n, scene, seed=seed, view_size=size,
-                                               photoreal=photoreal)
-    return out
+    return {f"{s}_{h}_{d}": draw(tmp / f"{s}_{h}_{d}", s, h, d, "tap", n, seed, size, spp)
+            for s in names for h, d in combos}
 
 
-def training_sessions(n_masks: int, size: int, tmp: Path) -> list[Sample]:
+def training_samples(n_masks: int, names, n: int, size: int, tmp: Path, spp: int) -> list[Sample]:
     """``n_masks`` true masks of raw sessions the benchmark does not label (other seeds, the drag motion)."""
     paths = []
-    for k, (hand, digit) in enumerate(COMBOS):
-        for scene_name in ("desk", "cluttered"):
-            truth = synth.make_raw_session(tmp / f"train_{scene_name}_{hand}_{digit}", hand, digit, "drag", 48,
-                                           synth.SCENES[scene_name], seed=1000 + k, view_size=size)
+    for name in names:
+        for k, (hand, digit) in enumerate(COMBOS):
+            truth = draw(tmp / f"train_{name}_{hand}_{digit}", name, hand, digit, "drag", n, 1000 + k, size, spp)
             open_session(truth.path)  # cuts the views out of the raw frames
             for j, v in enumerate(VIEWS):
                 for i, stem in enumerate(truth.stems):
@@ -153,13 +157,17 @@ def main(argv=None) -> int:
     ap.add_argument("--combos", default=",".join(f"{h}-{d}" for h, d in COMBOS))
     ap.add_argument("--segmenters", default=",".join(SEGMENTERS))
     ap.add_argument("--masks", type=int, default=50, help="true masks the learned segmenter trains on")
+    ap.add_argument("--train-scenes", default="desk,cluttered",
+                    help="scenes of the learned segmenter's training sessions (all four combos each)")
+    ap.add_argument("--train-frames", type=int, default=48, help="frames a training session")
     ap.add_argument("--steps", type=int, default=TrainSettings().steps, help="its training steps")
     ap.add_argument("--size", type=int, default=256, help="view size in px")
-    ap.add_argument("--spp", type=int, default=32, help="photoreal samples per pixel")
+    ap.add_argument("--spp", type=int, default=16, help="photoreal samples per pixel")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     combos = [tuple(c.split("-")) for c in args.combos.split(",")]
-    chosen = {k: v for k, v in scenes().items() if k in args.scenes.split(",")}
+    chosen = [k for k in scenes() if k in args.scenes.split(",")]
+    trained_on = [k for k in scenes() if k in args.train_scenes.split(",")]
     wanted = args.segmenters.split(",")
     if unknown := set(wanted) - set(SEGMENTERS):
         ap.error(f"unknown segmenters {sorted(unknown)}; choose from {SEGMENTERS}")
@@ -173,9 +181,10 @@ def main(argv=None) -> int:
         print_rows("built-in segmenter", _pass(truths, tmp / "builtin.parquet", None))
     if "learned" in wanted or "self-trained" in wanted:
         train = dataclasses.replace(TrainSettings(), steps=args.steps)
-        samples = training_sessions(args.masks, args.size, tmp / "train")
+        samples = training_samples(args.masks, trained_on, args.train_frames, args.size, tmp / "train", args.spp)
         model, report = train_segmenter(samples, train, seed=args.seed)
-        print(f"\nU-Net {train.network} trained on {len(samples)} true masks of 8 other sessions: "
+        print(f"\nU-Net {train.network} trained on {len(samples)} true masks of "
+              f"{4 * len(trained_on)} other sessions ({', '.join(trained_on)}): "
               f"{report.seconds:.0f} s, held-out IoU {report.holdout_iou:.3f}")
         if "learned" in wanted:
             print_rows(f"learned segmenter ({len(samples)} masks)", _pass(truths, tmp / "learned.parquet", model))
