@@ -63,17 +63,30 @@ def cmd_label(args) -> int:
     return 0
 
 
-def cmd_segment_train(args) -> int:
-    """Run ``autolabel segment train``: train a segmenter on sessions' masks and write its model file."""
-    import dataclasses
-
+def _model_out(args) -> Path:
+    """``--out`` of a command that writes a model file; an existing one only with ``--force``."""
     from .errors import SettingsError
-    from .segment import TrainSettings, load_samples, save_segmenter, train_segmenter
 
     out = Path(args.out)
     if out.exists() and not args.force:
         raise SettingsError(f"{out}: exists already (use --force to overwrite it)")
-    settings = TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+    return out
+
+
+def _train_settings(args):
+    """Return the segmenter's training settings, with ``--steps`` where given."""
+    import dataclasses
+
+    from .segment import TrainSettings
+
+    return TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+
+
+def cmd_segment_train(args) -> int:
+    """Run ``autolabel segment train``: train a segmenter on sessions' masks and write its model file."""
+    from .segment import load_samples, save_segmenter, train_segmenter
+
+    out, settings = _model_out(args), _train_settings(args)
     samples = load_samples(args.sessions, max_masks=args.max_masks)
     model, rep = train_segmenter(samples, settings, seed=args.seed, progress=not args.quiet)
     save_segmenter(model, out)
@@ -102,17 +115,11 @@ def cmd_segment_apply(args) -> int:
 
 def cmd_segment_self_train(args) -> int:
     """Run ``autolabel segment self-train``: train a segmenter on the sessions' own good labels."""
-    import dataclasses
-
-    from .errors import SettingsError
-    from .segment import TrainSettings, load_segmenter, save_segmenter
+    from .segment import load_segmenter, save_segmenter
     from .selftrain import SelfTrainSettings, self_train
 
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise SettingsError(f"{out}: exists already (use --force to overwrite it)")
-    train = TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
-    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=train)
+    out = _model_out(args)
+    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args))
     start = load_segmenter(args.segmenter) if args.segmenter else None
     work = Path(args.work) if args.work else out.with_name(out.stem + "-rounds")
     model, rounds = self_train(args.sessions, work, start, settings, seed=args.seed, progress=not args.quiet)

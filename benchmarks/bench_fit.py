@@ -24,6 +24,8 @@ weight map, matched target, runs of 16 frames):
   (the paper), instead of leaving out the finger pixels far from the tip;
 * ``no-prior``: no temporal prior on warm-started frames (the paper's independent fits);
 * ``velocity``: warm starts turned on at the previous frames' rate (``TrackingSettings.predict``);
+* ``window=48``, ``window=32``: a smaller silhouette window (samples a side; the sample
+  pitch grows to keep the mask in view), a cheaper Jacobian at a coarser pitch;
 * ``warm-both``: warm-started frames run both stages too (by default they skip the first,
   tip-guided one);
 * ``smoothed``: the base fits smoothed in time (:mod:`autolabel.smooth`) over the frames
@@ -60,7 +62,7 @@ TARGET_FPS = 30.0
 MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in n]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
-            "warm-both", "velocity", "truth-tips")
+            "warm-both", "velocity", "window=48", "window=32", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
@@ -80,6 +82,8 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "no-prior": (r(base, tracking=r(base.tracking, prior_per_rad2=0.0, prior_per_mm2=0.0)), "detected"),
         "warm-both": (r(base, stages=r(base.stages, warm_skips_first_stage=False)), "detected"),
         "velocity": (r(base, tracking=r(base.tracking, predict="velocity")), "detected"),
+        "window=48": (r(base, silhouette=r(base.silhouette, window=48)), "detected"),
+        "window=32": (r(base, silhouette=r(base.silhouette, window=32)), "detected"),
         "truth-tips": (base, "truth"),
     }
     return table[name]
