@@ -66,7 +66,9 @@ class QualitySettings:
         finger, but is not skin-coloured. On raw synthetic sessions real fingers scored
         0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
-        most this far apart (RMS, mm); farther, the views found different things.
+        most this far apart (RMS, mm); farther, the views found different things. Tips on
+        the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
+        3 mm rejects 2.6 % of the noisy masks' frames, every one with a 2D tip > 5 px off.
     """
 
     min_iou: float = 0.3
@@ -77,7 +79,7 @@ class QualitySettings:
     trend_half_window: int = 5
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
-    max_ray_gap_mm: float = 10.0
+    max_ray_gap_mm: float = 3.0
     unconfirmed_neighbours: int = 2
 
 

@@ -38,14 +38,18 @@ import jax
 import numpy as np
 
 from autolabel import synth
+from autolabel.conventions import VIEWS
 from autolabel.datasets import load
 from autolabel.fit import USABLE_RESULTS
+from autolabel.geometry import triangulate
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.quality import QualitySettings, judge_track
+from autolabel.rig import load_rig
 
 BAD_MM = 5.0
 OFF = QualitySettings(min_iou=0.0, max_tip_error_px=np.inf, max_jump_mm=np.inf, max_trend_ratio=np.inf,
-                      min_trend_mm=np.inf, max_label_sigma_mm=np.inf)
+                      min_trend_mm=np.inf, max_label_sigma_mm=np.inf, min_skin=0.0, max_ray_gap_mm=np.inf,
+                      unconfirmed_neighbours=0)
 
 
 def auc(x: np.ndarray, bad: np.ndarray, good: np.ndarray) -> float:
@@ -101,6 +105,13 @@ def main() -> None:
             tracks.append((rows[lo:hi], own))
     failures = ["" if r in USABLE_RESULTS else r for r in d["result"]]
     ious = np.stack([d["iou_rear"], d["iou_top"]], axis=1)
+    # The views' ray gap as the front end measured it: of the 2D tips each row carries.
+    gaps = np.full(len(fitted), np.nan)
+    for name, tr in truths.items():
+        cams = [load_rig(tr.path / "rig.json")[v] for v in VIEWS]
+        for i in np.flatnonzero(d["session"] == name):
+            if np.isfinite(d["tip_2d"][i]).all():
+                gaps[i] = triangulate(cams, d["tip_2d"][i])[1]
     tip_err = np.stack([d["tip_error_2d_rear"], d["tip_error_2d_top"]], axis=1)
 
     def replay(q: QualitySettings):
@@ -110,7 +121,7 @@ def main() -> None:
         sigma = np.full(len(fitted), np.nan)
         for rows, own in tracks:
             v = judge_track(d["tip_fit"][rows], fitted[rows], [failures[i] for i in rows], ious[rows], tip_err[rows],
-                            q, base.smooth)
+                            q, base.smooth, ray_gap_mm=gaps[rows])
             acc = v.accepted
             w = rows[own]
             accepted[w] = acc[own]

@@ -13,7 +13,8 @@ hands, thumb and index. All sessions are labelled together with
 
 - ``built-in``: the background/skin segmenter, fitted on each session's own frames;
 - ``learned``: a U-Net trained on ``--masks`` true masks (default 50) of *other* raw
-  sessions (other seeds, the drag motion, every hand and digit, in ``--train-scenes``);
+  sessions (other seeds, the drag motion, every hand and digit, in ``--train-scenes``, by
+  default the benchmark's scenes: a user trains on masks of their own setup);
 - ``self-trained``: one round of :func:`autolabel.selftrain.self_train` from the learned
   model on the benchmark's own sessions (their good labels become pseudo-masks; no true
   mask), then labelled again.
@@ -25,7 +26,7 @@ seconds per frame of the whole labelling (preprocessing and segmentation include
 
     python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
                                    [--segmenters built-in,learned,self-trained] [--masks 50]
-    python benchmarks/bench_raw.py --scenes photoreal --train-scenes photoreal --frames 24 --train-frames 12
+    python benchmarks/bench_raw.py --scenes photoreal --frames 24 --train-frames 24
 """
 
 from __future__ import annotations
@@ -157,8 +158,8 @@ def main(argv=None) -> int:
     ap.add_argument("--combos", default=",".join(f"{h}-{d}" for h, d in COMBOS))
     ap.add_argument("--segmenters", default=",".join(SEGMENTERS))
     ap.add_argument("--masks", type=int, default=50, help="true masks the learned segmenter trains on")
-    ap.add_argument("--train-scenes", default="desk,cluttered",
-                    help="scenes of the learned segmenter's training sessions (all four combos each)")
+    ap.add_argument("--train-scenes", help="scenes of the learned segmenter's training sessions, all four combos "
+                    "each (default: those of --scenes, as a user trains on masks of their own setup)")
     ap.add_argument("--train-frames", type=int, default=48, help="frames a training session")
     ap.add_argument("--steps", type=int, default=TrainSettings().steps, help="its training steps")
     ap.add_argument("--size", type=int, default=256, help="view size in px")
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     combos = [tuple(c.split("-")) for c in args.combos.split(",")]
     chosen = [k for k in scenes() if k in args.scenes.split(",")]
-    trained_on = [k for k in scenes() if k in args.train_scenes.split(",")]
+    trained_on = [k for k in scenes() if k in (args.train_scenes or args.scenes).split(",")]
     wanted = args.segmenters.split(",")
     if unknown := set(wanted) - set(SEGMENTERS):
         ap.error(f"unknown segmenters {sorted(unknown)}; choose from {SEGMENTERS}")

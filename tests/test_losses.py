@@ -350,7 +350,7 @@ def test_prepare_view_validates_shapes():
         losses.prepare_view(np.zeros((64, 64, 3)), None, 40.0, 64)
     t = losses.prepare_view(np.zeros((100, 80), bool), None, 40.0, 32)
     assert t.mask.shape == (32, 32) and t.weight.shape == (32, 32) and t.col_target.shape == (32,)
-    assert t.image_size == (80, 100)
+    assert tuple(np.asarray(t.image_size)) == (80, 100)
 
 
 def test_tip_weight_of_vertex_tips():
