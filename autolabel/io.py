@@ -21,9 +21,11 @@ import os
 import re
 import socket
 import struct
+import sys
 import uuid
 import zlib
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -148,15 +150,150 @@ def read_json(path: str | os.PathLike, error: type[AutolabelError] = AutolabelEr
         raise error(f"{path}: not valid JSON ({e})") from None
 
 
+def host_name() -> str:
+    """Return this machine's name as it appears in temporary file names: ``[A-Za-z0-9_-]``, at most 32 characters."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname())[:32] or "host"
+
+
 def temporary_path(final: str | os.PathLike) -> Path:
     """Name a hidden file beside ``final`` for writing it atomically: ``.<name>.tmp-<host>-<pid>-<random>``.
 
     Unique across processes and hosts sharing a file system, so concurrent writers never
     collide; the dot keeps it out of :func:`list_images` and of pyarrow's dataset discovery.
+    :func:`parse_temporary` reads the name back.
     """
     final = Path(final)
-    host = re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname())[:32] or "host"
-    return final.with_name(f".{final.name}.tmp-{host}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    return final.with_name(f".{final.name}.tmp-{host_name()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+_TEMPORARY = re.compile(r"^\.(?P<final>.+)\.tmp-(?P<host>[A-Za-z0-9_-]*?)-(?P<pid>\d+)-(?P<random>[0-9a-f]+)$")
+
+
+@dataclass(frozen=True)
+class TemporaryName:
+    """What a :func:`temporary_path` name says: the file it becomes, and the writer's host and process."""
+
+    final: str
+    host: str
+    pid: int
+
+
+def parse_temporary(name: str) -> TemporaryName | None:
+    """Read a :func:`temporary_path` file name; ``None`` for any other name."""
+    m = _TEMPORARY.match(name)
+    return TemporaryName(m["final"], m["host"], int(m["pid"])) if m else None
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process of this id runs on this machine (one of another user counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def is_stale_temporary(name: str) -> bool:
+    """Whether ``name`` is a temporary file whose writer is known to be dead.
+
+    Only a writer of this host can be checked (its process id is gone); a temporary file of
+    another host, or of a live process, is never stale: removing it could break a live write.
+    """
+    tmp = parse_temporary(name)
+    return tmp is not None and tmp.host == host_name() and tmp.pid != os.getpid() and not process_alive(tmp.pid)
+
+
+class FileLock:
+    """An exclusive advisory lock on a file, held until :meth:`release` or until the process ends.
+
+    ``flock`` on POSIX (NFSv4 and local file systems carry it between hosts; a killed
+    process, even by ``kill -9``, releases it), ``msvcrt.locking`` on Windows. The lock file
+    holds the holder's ``host pid`` for error messages; it is never removed (removing a lock
+    file races with the next taker).
+    """
+
+    def __init__(self, path: Path, fd: int):
+        self.path, self._fd = path, fd
+
+    @classmethod
+    def acquire(cls, path: str | os.PathLike, blocking: bool = True) -> FileLock | None:
+        """Take the lock of ``path`` (created if missing); ``None`` when not ``blocking`` and it is held."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            _lock_fd(fd, blocking)
+        except OSError:
+            os.close(fd)
+            if blocking:
+                raise
+            return None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{host_name()} {os.getpid()}\n".encode())
+        return cls(path, fd)
+
+    def still_at_path(self) -> bool:
+        """Whether the locked file is still the one at :attr:`path` (not removed or replaced since)."""
+        try:
+            return os.path.samestat(os.fstat(self._fd), os.stat(self.path))
+        except OSError:
+            return False
+
+    def release(self) -> None:
+        """Give the lock up (closing the file releases it)."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __enter__(self) -> FileLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_holder(path: str | os.PathLike) -> str:
+    """Return the ``host pid`` a lock file names (its last holder), or ``"unknown"``."""
+    try:
+        return Path(path).read_text().strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+if sys.platform == "win32":
+    import msvcrt
+
+    def _lock_fd(fd: int, blocking: bool) -> None:
+        msvcrt.locking(fd, msvcrt.LK_LOCK if blocking else msvcrt.LK_NBLCK, 1)
+else:
+    import fcntl
+
+    def _lock_fd(fd: int, blocking: bool) -> None:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+
+
+def publish_exclusive(tmp: str | os.PathLike, final: str | os.PathLike) -> None:
+    """Move a finished temporary file to ``final`` atomically, failing if ``final`` exists.
+
+    A hard link then unlinking the temporary name: unlike :func:`os.replace`, a file another
+    writer put there first is never overwritten (``FileExistsError``). File systems without
+    hard links fall back to a check then a rename.
+    """
+    tmp, final = Path(tmp), Path(final)
+    try:
+        os.link(tmp, final)
+    except FileExistsError:
+        raise
+    except OSError:
+        if final.exists():
+            raise FileExistsError(str(final)) from None
+        os.replace(tmp, final)
+        return
+    tmp.unlink()
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
