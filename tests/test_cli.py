@@ -65,12 +65,14 @@ def _error_line(proc: subprocess.CompletedProcess) -> str:
 
 
 def _committed(out: Path) -> set[str]:
-    """Part files the dataset's manifest lists as finished (empty while it is absent)."""
-    try:
-        manifest = json.loads((out / "_manifest.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return set()
-    return {entry["file"] for entry in manifest.get("chunks", [])}
+    """Part files the dataset's session manifests list as finished (empty while there are none)."""
+    files = set()
+    for path in (out / "__sessions").glob("*.json"):
+        try:
+            files |= {entry["file"] for entry in json.loads(path.read_text()).get("chunks", [])}
+        except (FileNotFoundError, json.JSONDecodeError):
+            pass
+    return files
 
 
 def _sha(path: Path) -> str:

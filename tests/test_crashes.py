@@ -61,13 +61,14 @@ MOMENTS = {
                 os.kill(os.getpid(), signal.SIGKILL)
             return original(table, path, durable)
     """),
-    "a part written, its manifest entry not": ("autolabel.datasets._writer", "DatasetWriter._write_manifest", """
+    "a part written, its manifest entry not": ("autolabel.datasets._writer",
+                                               "DatasetWriter._write_session_manifest", """
         calls = [0]
-        def patched(self):
+        def patched(self, session):
             calls[0] += 1
-            if calls[0] == 3:  # 1: the empty manifest, 2: chunk 0, 3: chunk 1 (its part is in place)
+            if calls[0] == 3:  # 1: the session's empty manifest, 2: chunk 0, 3: chunk 1 (its part is in place)
                 os.kill(os.getpid(), signal.SIGKILL)
-            return original(self)
+            return original(self, session)
     """),
 }
 
@@ -125,10 +126,18 @@ def reference(raw, tmp_path_factory):
     return load(out)
 
 
+def _in_dataset(paths) -> list[str]:
+    """Mask paths (absolute, as load gives them) from the dataset folder down."""
+    return [p[p.index("/__masks/"):] if p else "" for p in map(str, paths)]
+
+
 def _same_rows(a: dict, b: dict) -> None:
     assert list(a["frame"]) == list(b["frame"])
     for key in a:
         if key in ("session_path",):
+            continue
+        if key.startswith("mask_"):  # in each run's own dataset folder
+            assert _in_dataset(a[key]) == _in_dataset(b[key]), key
             continue
         x, y = np.asarray(a[key]), np.asarray(b[key])
         if x.dtype.kind == "f":

@@ -36,7 +36,7 @@ from autolabel.datasets import (
     read_table,
 )
 from autolabel.datasets._schema import IMAGE_STRUCT, rows_to_table
-from autolabel.datasets._writer import MANIFEST, part_name
+from autolabel.datasets._writer import SESSIONS_DIR, part_name
 
 SIZE = 24  # view images are SIZE x SIZE px
 META = {
@@ -185,7 +185,7 @@ def test_killed_run_leaves_whole_chunks_and_resumes(tmp_path):
     orphan = root / part_name("s01", 9)
     shutil.copy(root / part_name("s01", 0), orphan)
 
-    with DatasetWriter(root, META, resume=True) as w:
+    with DatasetWriter(root, META, resume=True, sessions=["s01"]) as w:
         assert w.done_chunks() == {("s01", 0), ("s01", 1)}
         assert not orphan.exists()
         assert not any(p.name.startswith(".") and "tmp" in p.name for p in root.iterdir())
@@ -197,7 +197,7 @@ def test_killed_run_leaves_whole_chunks_and_resumes(tmp_path):
         warnings.simplefilter("error")  # finished now: no warning
         got = load(root)
     assert got["index"].tolist() == list(range(16))  # every chunk once
-    manifest = json.loads((root / MANIFEST).read_text())
+    manifest = json.loads((root / SESSIONS_DIR / "s01.json").read_text())
     assert len(manifest["chunks"]) == 4 and manifest["complete"]
 
 
@@ -208,7 +208,7 @@ def test_resume_recomputes_a_truncated_part(tmp_path):
             w.write_chunk("s01", chunk, _rows("s01", 4 * chunk, 4))
     part = root / part_name("s01", 1)
     part.write_bytes(part.read_bytes()[:200])  # a disk that lost the file's end
-    with DatasetWriter(root, META, resume=True) as w:
+    with DatasetWriter(root, META, resume=True, sessions=["s01"]) as w:
         assert w.done_chunks() == {("s01", 0), ("s01", 2)}
         w.write_chunk("s01", 1, _rows("s01", 4, 4))
     assert load(root)["index"].tolist() == list(range(12))

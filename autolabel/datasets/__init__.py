@@ -1,13 +1,18 @@
-"""Labelled datasets: schema, crash-safe incremental writer, readers, exports and mixup.
+"""Labelled datasets: schema, crash-safe incremental writers, readers, merges, exports and mixup.
 
 A dataset is a directory ``DATASET.parquet/`` of flat part files, one per finished
-``(session, chunk)``, that plain ``pyarrow.parquet.read_table(dir)``, ``pandas.read_parquet(dir)``
-and ``polars.read_parquet(dir + "/*.parquet")`` read as one table (layout in
-:mod:`autolabel.datasets._writer`). One row per labelled ``(frame, digit)``; columns in
-:data:`SCHEMA`; rig, mesh and settings in every file's key-value metadata
-(``autolabel.rig``, ``autolabel.mesh``, ``autolabel.settings``, ``autolabel.version``).
-Array layouts (``rotation`` (N, 3, 3), ``tip_2d`` (N, 2, 2) [rear, top], ...) are in
-:mod:`autolabel.datasets._reader`; mixed two-finger samples in :mod:`autolabel.datasets._mixup`.
+``(session_id, chunk)``, that plain ``pyarrow.parquet.read_table(dir)``, ``pyarrow.dataset``,
+``pandas.read_parquet(dir)``, ``polars.read_parquet(dir + "/*.parquet")`` and Hugging Face
+``datasets.load_dataset(dir)`` read as one table (layout in :mod:`autolabel.datasets._writer`).
+Several processes, on several hosts, may write one dataset at once, a session each; a
+killed writer is resumed without losing or doubling a row. One row per labelled ``(frame,
+digit)``; columns in :data:`SCHEMA` (format :data:`FORMAT`); rig, mesh and settings in
+every file's key-value metadata (``autolabel.rig``, ``autolabel.mesh``,
+``autolabel.settings``, ``autolabel.version``). Sessions are identified by ``session_id``
+(:func:`default_session_id`); their folders are stored relative to a root that readers can
+change (:mod:`autolabel.datasets._paths`). Array layouts (``rotation`` (N, 3, 3), ``tip_2d``
+(N, 2, 2) [rear, top], ...) are in :mod:`autolabel.datasets._reader`; mixed two-finger samples
+in :mod:`autolabel.datasets._mixup`.
 
 Imports nothing of ``autolabel`` but its version, conventions and errors, so trainers can use
 it without JAX.
@@ -26,11 +31,13 @@ from ..errors import DatasetError
 from ._export import export_npz, export_parquet
 from ._mixup import mixup, mixup_pairs
 from ._reader import DatasetWarning, FrameDataset, iter_batches, label_to_class, load, metadata, read_table
-from ._schema import CLASS_NAMES, SCHEMA, make_row, mesh_metadata
+from ._schema import CLASS_NAMES, FORMAT, SCHEMA, dataset_mesh_arrays, make_row, mesh_metadata
+from ._session_id import assign_session_ids, default_session_id, session_id_of
 from ._writer import DatasetWriter
 
 __all__ = [
-    "CLASS_NAMES", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "FrameDataset", "export_npz",
-    "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata", "metadata", "mixup",
-    "mixup_pairs", "read_table",
+    "CLASS_NAMES", "FORMAT", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "FrameDataset",
+    "assign_session_ids", "dataset_mesh_arrays", "default_session_id", "export_npz",
+    "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata",
+    "metadata", "mixup", "mixup_pairs", "read_table", "session_id_of",
 ]

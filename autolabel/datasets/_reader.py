@@ -1,8 +1,11 @@
 """Reading datasets: whole tables, numpy arrays, metadata and training batches.
 
-Every function takes either a dataset directory (as written by :class:`DatasetWriter`) or a
-single ``.parquet`` file (an :func:`export_parquet` output, or one part). Arrays follow one
-layout, shared with the npz export::
+Every function takes a dataset directory (as written by :class:`DatasetWriter` or
+:func:`~autolabel.datasets.merge_datasets`), a folder of parquet files (a sharded
+:func:`export_parquet`), a single ``.parquet`` file (an export, or one part), or a list of
+these, read as one: rows sorted by ``(session, session_id, index, digit)``; a session in two
+of them counts once where its rows agree and is an error where they do not. Arrays follow
+one layout, shared with the npz export::
 
     rotation     (N, 3, 3) float32   row-major, mesh frame -> phone frame
     translation  (N, 3)    float32   mm
@@ -16,6 +19,11 @@ layout, shared with the npz export::
 plus every column of :data:`SCHEMA` under its own name (``tip_2d_rear`` (N, 2), ``iou_rear``
 (N,), ...). Strings are fixed-width numpy unicode arrays (``dtype.kind == "U"``), never
 object arrays, so that the same dict can be saved to npz without pickle.
+
+Paths come back absolute: ``session_path`` resolved against the dataset's session root, or
+against ``root`` where the caller gives one (sessions moved to another place or machine);
+``mask_rear``/``mask_top`` against the dataset folder (:mod:`autolabel.datasets._paths`).
+The files themselves hold them relative.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ import json
 import os
 import struct
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,75 +45,116 @@ import pyarrow.parquet as pq
 
 from ..io import read_mask as read_bool_mask
 from ..io import read_rgb
-from ._schema import CLASS_NAMES, SCHEMA, VIEWS, DatasetError, decode_metadata
-from ._writer import MANIFEST, PART_GLOB
+from ._paths import resolve_path
+from ._schema import (
+    CLASS_NAMES,
+    FORMAT_V1,
+    SCHEMA,
+    VIEWS,
+    DatasetError,
+    decode_metadata,
+    encode_metadata,
+    union_metadata,
+)
+from ._writer import MANIFEST, PART_GLOB, read_manifest, read_session_manifests
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_SORT_KEYS = ("session", "session_id", "index", "digit")
+#: Columns that say where things are, not what was labelled: they differ between copies of a session.
+PATH_COLUMNS = ("session_path", "mask_rear", "mask_top")
+
+Source = str | os.PathLike
+Sources = Source | Sequence[Source]
 
 
 # -- files ---------------------------------------------------------------------------------
-def _resolve(path: str | os.PathLike) -> Path:
+def _resolve(path: Source) -> Path:
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such dataset directory or parquet file")
     return path
 
 
+def _sources(path: Sources) -> list[Path]:
+    """Return the datasets that ``path`` names: one, or each of a list."""
+    if isinstance(path, (str, os.PathLike)):
+        return [_resolve(path)]
+    paths = [_resolve(p) for p in path]
+    if not paths:
+        raise DatasetError("no dataset given (an empty list)")
+    return paths
+
+
+def _roots(root, n: int) -> list[Source | None]:
+    if root is None or isinstance(root, (str, os.PathLike)):
+        return [root] * n
+    roots = list(root)
+    if len(roots) != n:
+        raise DatasetError(f"{len(roots)} roots given for {n} datasets; give one root, or one per dataset")
+    return roots
+
+
 class DatasetWarning(UserWarning):
     """A dataset that reads, but is not what a finished run writes (an interrupted run's)."""
 
 
-def part_files(path: str | os.PathLike) -> list[Path]:
+def unfinished_sessions(path: Source) -> list[str]:
+    """List the session ids of a dataset directory whose run has not finished (``["*"]``: format 1, all of them)."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    if manifest.get("format") == FORMAT_V1:
+        return [] if manifest.get("complete", True) else ["*"]
+    return sorted(s for s, m in read_session_manifests(path).items() if not m.get("complete", False))
+
+
+def part_files(path: Source) -> list[Path]:
     """List the parquet files that make up ``path``: its parts if a directory, else itself.
 
     Raises
     ------
     DatasetError
-        for a directory that is not a dataset (no manifest and no part files).
+        for a directory that is not a dataset (no manifest and no parquet files).
 
     Warns
     -----
     DatasetWarning
-        for a dataset whose run has not finished (interrupted, or stopped by an error):
-        its rows are whole, but frames are missing until it is resumed.
+        for a dataset with a session whose run has not finished (interrupted, stopped by an
+        error, or still running): its rows are whole, but frames are missing until it is
+        resumed.
     """
     path = _resolve(path)
     if not path.is_dir():
         return [path]
-    files = sorted(path.glob(PART_GLOB))
-    manifest = path / MANIFEST
-    if not manifest.is_file():
+    if not (path / MANIFEST).is_file():
+        files = sorted(p for p in path.glob("*.parquet") if not p.name.startswith((".", "_")))
         if not files:
-            raise DatasetError(f"{path}: not an autolabel dataset (no {MANIFEST} and no part files)")
+            raise DatasetError(f"{path}: not an autolabel dataset (no {MANIFEST} and no parquet files)")
         return files
-    try:
-        complete = json.loads(manifest.read_text()).get("complete", True)
-    except (ValueError, AttributeError):
-        raise DatasetError(f"{manifest}: not a readable manifest") from None
-    if not complete:
-        warnings.warn(DatasetWarning(f"{path}: the run that writes this dataset has not finished (interrupted or "
-                                     "stopped by an error); resume it (autolabel label ... --resume) to complete it"),
-                      stacklevel=3)
+    files = sorted(path.glob(PART_GLOB))
+    unfinished = unfinished_sessions(path)
+    if unfinished:
+        which = "this dataset" if unfinished == ["*"] else f"session(s) {', '.join(unfinished[:5])}" + (
+            f" and {len(unfinished) - 5} more" if len(unfinished) > 5 else "")
+        warnings.warn(DatasetWarning(f"{path}: the run that writes {which} has not finished (interrupted, stopped by "
+                                     "an error, or still running); resume it (autolabel label ... --resume) to "
+                                     "complete it"), stacklevel=3)
     return files
 
 
-def dataset_root(path: str | os.PathLike) -> Path:
+def dataset_root(path: Source) -> Path:
     """Return the folder that relative ``mask_rear``/``mask_top`` paths are resolved against."""
     path = _resolve(path).absolute()
     return path if path.is_dir() else path.parent
 
 
-def raw_metadata(path: str | os.PathLike) -> dict[str, str]:
-    """Read the dataset-wide key-value metadata as stored (text values).
-
-    A directory's comes from its manifest (the part files add only their chunk id and
-    per-session entries); a file's from its footer.
-    """
-    path = _resolve(path)
+def _raw_metadata_one(path: Path) -> dict[str, str]:
     if path.is_dir():
-        manifest = path / MANIFEST
-        if manifest.is_file():
-            return dict(json.loads(manifest.read_text()).get("metadata", {}))
+        if (path / MANIFEST).is_file():
+            manifest = read_manifest(path)
+            out = dict(manifest.get("metadata", {}))
+            if manifest.get("session_root"):
+                out["autolabel.session_root"] = str(manifest["session_root"])
+            return out
         files = part_files(path)
         if not files:
             return {}
@@ -114,65 +163,197 @@ def raw_metadata(path: str | os.PathLike) -> dict[str, str]:
     return {k.decode(): v.decode() for k, v in meta.items()}
 
 
-def metadata(path: str | os.PathLike, session: str | None = None) -> dict[str, Any]:
+def raw_metadata(path: Sources) -> dict[str, str]:
+    """Read the dataset-wide key-value metadata as stored (text values).
+
+    A directory's comes from its manifest (the part files add only their chunk id and
+    per-session entries); a file's from its footer. For several datasets, the union of
+    theirs (:func:`~autolabel.datasets._schema.union_metadata`), keys on which they
+    disagree left out.
+    """
+    paths = _sources(path)
+    if len(paths) == 1:
+        return _raw_metadata_one(paths[0])
+    merged: dict[str, Any] = {}
+    dropped: set[str] = set()
+    for p in paths:
+        merged, conflicts = union_metadata(merged, decode_metadata(_raw_metadata_one(p)))
+        dropped |= {c.split(".")[0] for c in conflicts}
+    return encode_metadata({k: v for k, v in merged.items() if k not in dropped})
+
+
+def metadata(path: Sources, session: str | None = None) -> dict[str, Any]:
     """Read and parse the metadata: ``{"rig": dict, "mesh": dict, "settings": dict, "version": str, ...}``.
 
     Parameters
     ----------
-    path : dataset directory or parquet file.
+    path : dataset directory or parquet file (or several: :func:`raw_metadata`).
     session : if given, the metadata of that session's first part file, which includes
-        entries the writer added per session (e.g. its own ``rig``).
+        entries the writer added per session (e.g. its own ``rig``); a session id or a
+        session (folder) name.
     """
     if session is None:
         return decode_metadata(raw_metadata(path))
-    for file in part_files(path):
+    for file in (f for p in _sources(path) for f in part_files(p)):
         meta = decode_metadata(pq.read_schema(file).metadata)
         # The writer names each part's session in its metadata; other files are searched.
-        owner = meta.get("chunk", {}).get("session")
-        if owner is None:
-            owner = session if session in pq.read_table(file, columns=["session"])["session"].to_pylist() else None
-        if owner == session:
+        chunk = meta.get("chunk", {})
+        owners = {chunk.get("session"), chunk.get("session_name")} - {None}
+        if not owners:
+            names = pq.read_table(file, columns=["session"])["session"].to_pylist()
+            owners = {session} if session in names else set()
+        if session in owners:
             return meta
     raise DatasetError(f"{path}: no rows of session {session!r}")
 
 
 # -- tables --------------------------------------------------------------------------------
+def _upgrade(table: pa.Table) -> pa.Table:
+    """Give a format-1 table the columns format 2 added (``session_id`` = ``session``)."""
+    if "session_id" not in table.column_names and "session" in table.column_names:
+        at = table.column_names.index("session") + 1
+        table = table.add_column(at, SCHEMA.field("session_id"), table.column("session"))
+    return table
+
+
+def _resolve_paths(table: pa.Table, folder: Path, session_root: Path) -> pa.Table:
+    """Make ``session_path`` and the mask paths absolute (module docstring)."""
+    for name in PATH_COLUMNS:
+        if name not in table.column_names:
+            continue
+        base = session_root if name == "session_path" else folder
+        stored = pc.fill_null(table.column(name), "").to_pylist()
+        done = {v: resolve_path(v, base) for v in set(stored)}
+        values = [done[v] for v in stored]
+        at = table.column_names.index(name)
+        table = table.set_column(at, table.schema.field(at), pa.array(values, pa.string()))
+    return table
+
+
+def _session_mask(table: pa.Table, sessions: Sequence[str]) -> pa.Array:
+    """Whether each row's ``session_id`` is one of ``sessions``."""
+    ids = np.array(pc.fill_null(table.column("session_id"), "").to_pylist(), dtype=str)
+    return pa.array(np.isin(ids, np.array(list(sessions), dtype=str)))
+
+
+def session_root_of(path: Source, root: Source | None = None) -> Path:
+    """Return the folder a dataset's relative ``session_path`` values are resolved against.
+
+    ``root`` when given; else the ``session_root`` recorded when the dataset was written;
+    else the dataset folder (a single file's folder).
+    """
+    if root is not None:
+        return Path(root).absolute()
+    recorded = decode_metadata(_raw_metadata_one(_resolve(path))).get("session_root")
+    return Path(recorded) if recorded else dataset_root(path)
+
+
+def _read_one(path: Path, columns: list[str] | None, accepted_only: bool, root: Source | None) -> pa.Table:
+    files = part_files(path)
+    if not files:
+        table = SCHEMA.empty_table()
+        if columns:
+            table = table.select([c for c in dict.fromkeys([*columns, *_SORT_KEYS]) if c in table.column_names])
+    else:
+        dataset = ds.dataset([str(f) for f in files], format="parquet")
+        present = dataset.schema.names
+        wanted = None
+        if columns is not None:
+            # Sorting and combining need these, whether or not the caller asked for them.
+            wanted = [c for c in dict.fromkeys([*columns, *_SORT_KEYS, "session"]) if c in present]
+        accepted = (ds.field("accepted") == True) if accepted_only else None  # noqa: E712
+        table = dataset.to_table(columns=wanted, filter=accepted)
+    table = _upgrade(table).replace_schema_metadata(None)
+    return _resolve_paths(table, dataset_root(path), session_root_of(path, root))
+
+
+def _sorted(table: pa.Table, keys: Sequence[str] = _SORT_KEYS) -> pa.Table:
+    order = [(c, "ascending") for c in keys if c in table.column_names]
+    return table.sort_by(order) if order and table.num_rows else table
+
+
+def _rows_equal(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(N,)`` whether row ``i`` of ``u`` and ``v`` agree in every element (NaN equal to NaN)."""
+    same = u == v
+    if u.dtype.kind == "f":
+        same |= np.isnan(u) & np.isnan(v)
+    return same.reshape(len(u), -1).all(axis=1)
+
+
+def first_difference(a: pa.Table, b: pa.Table) -> str:
+    """Say where two copies of a session's rows differ (path columns aside); ``""`` when they agree.
+
+    Both are compared sorted by ``(index, digit)``; floats bit for bit but NaN equal to NaN.
+    """
+    a, b = _sorted(a, ("index", "digit")), _sorted(b, ("index", "digit"))
+    if a.num_rows != b.num_rows:
+        return f"{a.num_rows} rows against {b.num_rows}"
+    x, y = table_to_arrays(a), table_to_arrays(b)
+    for name in sorted((set(x) & set(y)) - set(PATH_COLUMNS)):
+        rows = np.flatnonzero(~_rows_equal(x[name], y[name]))
+        if len(rows):
+            return f"column {name!r} differs, first at frame {x['frame'][rows[0]] if 'frame' in x else rows[0]}"
+    return ""
+
+
+def _combine(tables: list[pa.Table], paths: list[Path]) -> pa.Table:
+    """One table of several datasets' tables: a session found again is dropped if equal, an error if not."""
+    seen: dict[str, int] = {}
+    keep = []
+    for i, table in enumerate(tables):
+        ids = set(table.column("session_id").unique().to_pylist()) if "session_id" in table.column_names else set()
+        again = sorted(s for s in ids if s in seen)
+        for s in again:
+            a = tables[seen[s]].filter(_session_mask(tables[seen[s]], [s]))
+            diff = first_difference(a, table.filter(_session_mask(table, [s])))
+            if diff:
+                raise DatasetError(
+                    f"session {s!r} is in {paths[seen[s]]} and in {paths[i]} with different rows ({diff}); read "
+                    "one of them, or relabel one with another --session-id"
+                )
+        if again:
+            table = table.filter(pa.array(~np.asarray(_session_mask(table, again))))
+        for s in ids:
+            seen.setdefault(s, i)
+        keep.append(table)
+    return pa.concat_tables(keep, promote_options="default")
+
+
 def read_table(
-    path: str | os.PathLike,
+    path: Sources,
     columns: list[str] | None = None,
     accepted_only: bool = False,
+    root: Source | Sequence[Source] | None = None,
 ) -> pa.Table:
-    """Read the whole dataset as one table, sorted by ``(session, index, digit)``.
+    """Read the whole dataset (or several as one) as one table, sorted by ``(session, session_id, index, digit)``.
 
     Parameters
     ----------
-    path : dataset directory or parquet file.
+    path : dataset directory or parquet file, or a list of them.
     columns : columns to read (all when ``None``).
     accepted_only : keep only rows with ``accepted`` true.
+    root : the folder the sessions are in now, when they have moved since the dataset was
+        written: relative ``session_path`` values are resolved against it instead of the
+        dataset's session root. One for all datasets, or one per dataset.
 
     Returns
     -------
     pyarrow.Table
-        With the dataset-wide metadata (see :func:`raw_metadata`).
+        With absolute paths (module docstring) and the dataset-wide metadata (see
+        :func:`raw_metadata`).
+
+    Raises
+    ------
+    DatasetError
+        a session is in two of the datasets with different rows (named, with the first
+        difference).
     """
-    files = part_files(path)
-    meta = raw_metadata(path)
-    if not files:
-        table = SCHEMA.empty_table()
-        return (table.select(columns) if columns else table).replace_schema_metadata(meta)
-    dataset = ds.dataset([str(f) for f in files], format="parquet")
-    wanted = list(columns) if columns else None
-    if wanted is not None:
-        # Sorting needs these, whether or not the caller asked for them.
-        wanted += [c for c in ("session", "index", "digit") if c not in wanted and c in dataset.schema.names]
-    table = dataset.to_table(
-        columns=wanted, filter=(ds.field("accepted") == True) if accepted_only else None  # noqa: E712
-    )
-    keys = [(c, "ascending") for c in ("session", "index", "digit") if c in table.column_names]
-    table = table.sort_by(keys) if keys else table
+    paths = _sources(path)
+    tables = [_read_one(p, columns, accepted_only, r) for p, r in zip(paths, _roots(root, len(paths)), strict=True)]
+    table = _sorted(tables[0] if len(tables) == 1 else _combine(tables, paths))
     if columns:
         table = table.select(columns)
-    return table.replace_schema_metadata(meta)
+    return table.replace_schema_metadata(raw_metadata(paths))
 
 
 def _fixed_list_to_numpy(column: pa.ChunkedArray) -> np.ndarray:
@@ -232,16 +413,25 @@ def label_to_class(labels: np.ndarray) -> np.ndarray:
     return ids
 
 
-def load(path: str | os.PathLike, accepted_only: bool = False) -> dict[str, np.ndarray]:
-    """All rows as numpy arrays (module layout), sorted by ``(session, index, digit)``.
+def load(
+    path: Sources, accepted_only: bool = False, root: Source | Sequence[Source] | None = None
+) -> dict[str, np.ndarray]:
+    """All rows as numpy arrays (module layout), sorted by ``(session, session_id, index, digit)``.
+
+    Parameters
+    ----------
+    path : dataset directory or parquet file, or a list of them (read as one).
+    accepted_only : keep only accepted rows.
+    root : where the sessions are now, if they moved (:func:`read_table`).
 
     Examples
     --------
     >>> labels = load("out/DATASET.parquet")
     >>> labels["rotation"].shape, labels["frame"].dtype.kind
     ((N, 3, 3), 'U')
+    >>> both = load(["day1.parquet", "day2.parquet"], root="/data/sessions")  # doctest: +SKIP
     """
-    return table_to_arrays(read_table(path, accepted_only=accepted_only))
+    return table_to_arrays(read_table(path, accepted_only=accepted_only, root=root))
 
 
 # -- images --------------------------------------------------------------------------------
@@ -307,14 +497,20 @@ def read_mask(path: Path) -> np.ndarray:
     return read_bool_mask(path).astype(np.uint8)
 
 
-def mask_file(root: Path, rel: str) -> Path | None:
-    """Return the mask PNG a ``mask_rear``/``mask_top`` value points to, or ``None`` when empty."""
-    return (root / rel) if rel else None
+def mask_file(root: Path | None, rel: str) -> Path | None:
+    """Return the mask PNG a ``mask_rear``/``mask_top`` value points to, or ``None`` when empty.
+
+    Values as :func:`read_table` gives them are absolute; a relative one is taken relative
+    to ``root`` (the dataset folder).
+    """
+    if not rel:
+        return None
+    return Path(rel) if os.path.isabs(rel) or root is None else root / rel
 
 
 def load_views(
     arrays: dict[str, np.ndarray],
-    root: Path,
+    root: Path | None = None,
     sizes: ImageSizes | None = None,
     image_size: int | None = None,
     start: int = 0,
@@ -364,19 +560,20 @@ def load_views(
 
 
 def iter_batches(
-    path: str | os.PathLike,
+    path: Sources,
     batch_size: int,
     accepted_only: bool = True,
     shuffle: bool = False,
     seed: int = 0,
     with_images: bool = False,
     drop_last: bool = False,
+    root: Source | Sequence[Source] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
     """Batches of rows as numpy dicts (module layout), optionally with both view images.
 
     Parameters
     ----------
-    path : dataset directory or parquet file.
+    path : dataset directory or parquet file, or a list of them (read as one).
     batch_size : rows per batch (the last may be smaller unless ``drop_last``).
     accepted_only : skip rejected rows (a trainer's default).
     shuffle, seed : visit rows in a ``numpy.random.default_rng(seed)`` permutation instead
@@ -385,6 +582,7 @@ def iter_batches(
         ``has_mask`` (B, 2), read from ``session_path/views`` and the dataset's refined
         masks. Sizes are checked (see :class:`ImageSizes`).
     drop_last : skip the last batch when it is smaller than ``batch_size``.
+    root : where the sessions are now, if they moved (:func:`read_table`).
 
     Yields
     ------
@@ -393,17 +591,17 @@ def iter_batches(
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    table = read_table(path, accepted_only=accepted_only)
+    table = read_table(path, accepted_only=accepted_only, root=root)
     n = table.num_rows
     order = np.random.default_rng(seed).permutation(n) if shuffle else np.arange(n)
-    root, sizes = dataset_root(path), ImageSizes()
+    sizes = ImageSizes()
     for start in range(0, n, batch_size):
         idx = order[start:start + batch_size]
         if drop_last and len(idx) < batch_size:
             break
         batch = table_to_arrays(table.take(pa.array(idx)))
         if with_images:
-            views = list(load_views(batch, root, sizes))
+            views = list(load_views(batch, None, sizes))
             shapes = {v[0].shape for v in views}
             if len(shapes) > 1:
                 raise DatasetError(f"{path}: view images of different sizes {sorted(shapes)} in one batch")
@@ -423,11 +621,12 @@ class FrameDataset:
 
     Parameters
     ----------
-    path : dataset directory or parquet file.
+    path : dataset directory or parquet file, or a list of them (read as one).
     accepted_only : keep only accepted rows (a trainer's default).
     with_images : samples carry ``images (2, H, W, 3)`` uint8, ``masks (2, H, W)`` uint8 and
         ``has_mask (2,)`` (views in :data:`~autolabel.conventions.VIEWS` order).
     image_size : resize both views to ``S × S`` (and scale ``tip_2d`` to match).
+    root : where the sessions are now, if they moved (:func:`read_table`).
 
     Examples
     --------
@@ -436,11 +635,10 @@ class FrameDataset:
     ((3,), (2, 256, 256, 3))
     """
 
-    def __init__(self, path: str | os.PathLike, accepted_only: bool = True, with_images: bool = True,
-                 image_size: int | None = None):
-        self.path = Path(path)
-        self.arrays = load(path, accepted_only=accepted_only)
-        self.root = dataset_root(path)
+    def __init__(self, path: Sources, accepted_only: bool = True, with_images: bool = True,
+                 image_size: int | None = None, root: Source | Sequence[Source] | None = None):
+        self.paths = _sources(path)
+        self.arrays = load(self.paths, accepted_only=accepted_only, root=root)
         self.with_images, self.image_size = with_images, image_size
 
     def __len__(self) -> int:
@@ -454,7 +652,7 @@ class FrameDataset:
         i = int(i) % n
         sample = {k: v[i] for k, v in self.arrays.items()}
         if self.with_images:
-            images, masks, has, scale = next(load_views(self.arrays, self.root, None, self.image_size, i, i + 1))
+            images, masks, has, scale = next(load_views(self.arrays, None, None, self.image_size, i, i + 1))
             sample.update(images=images, masks=masks, has_mask=has)
             if self.image_size is not None:
                 sample["tip_2d"] = ((sample["tip_2d"] + 0.5) * scale - 0.5).astype(np.float32)

@@ -5,6 +5,11 @@ millimetres in the phone frame, pixels in the view images (pixel ``(0, 0)`` is t
 the top-left pixel). ``rotation`` is a row-major 3×3 matrix mapping the phalanx-mesh frame to
 the phone frame. A row whose fit did not happen (no finger, no tip found) still exists; its
 float fields are NaN, never null, so that every reader sees one dtype per column.
+
+Format 2 (:data:`FORMAT`) added ``session_id`` (what identifies a session's rows,
+:mod:`autolabel.datasets._session_id`; ``session`` stays the folder name) and stores
+``session_path`` relative to the dataset's session root (:mod:`autolabel.datasets._paths`).
+Format 1 datasets read as if ``session_id`` were ``session``; their absolute paths are kept.
 """
 
 from __future__ import annotations
@@ -12,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -27,7 +31,8 @@ from ..errors import DatasetError
 
 NO_FINGER = "no_finger"
 CLASS_NAMES = (NO_FINGER, "thumb", "index")  # class id of a label = its position here
-FORMAT = "autolabel.dataset/1"
+FORMAT = "autolabel.dataset/2"
+FORMAT_V1 = "autolabel.dataset/1"
 
 # Hugging Face datasets' ``Image`` feature is stored as this struct; PNG bytes or a path.
 IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -51,6 +56,7 @@ def _field(name: str, type_: pa.DataType | tuple, unit: str | None = None) -> pa
 
 SCHEMA = pa.schema([
     _field("session", pa.string()),
+    _field("session_id", pa.string()),
     _field("frame", pa.string()),
     _field("index", pa.int64()),
     _field("hand", pa.string()),
@@ -81,7 +87,7 @@ COLUMNS = tuple(SCHEMA.names)
 VECTOR_SIZES = {f.name: f.type.list_size for f in SCHEMA if pa.types.is_fixed_size_list(f.type)}
 FLOAT_COLUMNS = tuple(f.name for f in SCHEMA if f.type == pa.float32())
 STRING_COLUMNS = tuple(f.name for f in SCHEMA if f.type == pa.string())
-_REQUIRED_TEXT = ("session", "frame", "hand")
+_REQUIRED_TEXT = ("session", "session_id", "frame", "hand")
 
 
 def make_row(
@@ -89,6 +95,7 @@ def make_row(
     session: str,
     frame: str,
     index: int,
+    session_id: str | None = None,
     hand: str,
     digit: str,
     label: str | None = None,
@@ -115,7 +122,9 @@ def make_row(
 
     Parameters
     ----------
-    session, frame, index : session name, frame stem and its time order within the session.
+    session, frame, index : session (folder) name, frame stem and its time order within the session.
+    session_id : the session's stable id (:func:`~autolabel.datasets.default_session_id`);
+        defaults to ``session``.
     hand, digit : ``"left"``/``"right"`` and ``"thumb"``/``"index"`` (the session's finger).
     label : class for a trainer, one of :data:`CLASS_NAMES`; defaults to ``digit``. A frame
         without a finger has ``label="no_finger"`` and NaN pose.
@@ -126,8 +135,9 @@ def make_row(
     tip_2d_rear, tip_2d_top : ``(2,)`` px; NaN when the tip was not found in that view.
     accepted, reason : ``reason`` must be empty exactly when ``accepted`` (a rejected row
         says why).
-    session_path : absolute folder of the session (exports read
-        ``views/{rear,top}/<frame>.png`` there).
+    session_path : folder of the session (exports read ``views/{rear,top}/<frame>.png``
+        there): absolute, or relative to the dataset's session root. The writer stores
+        absolute paths relative to that root.
     mask_rear, mask_top : refined mask PNG relative to the dataset root, or ``""``.
 
     Returns
@@ -143,7 +153,8 @@ def make_row(
     [nan, nan, nan]
     """
     row = dict(
-        session=session, frame=frame, index=index, hand=hand, digit=digit,
+        session=session, session_id=session if session_id is None else session_id, frame=frame, index=index,
+        hand=hand, digit=digit,
         label=digit if label is None else label,
         rotation=rotation, translation=translation, tip=tip, tip_fit=tip if tip_fit is None else tip_fit,
         tip_2d_rear=tip_2d_rear, tip_2d_top=tip_2d_top,
@@ -182,8 +193,6 @@ def _normalise_row(row: Mapping[str, Any], where: str) -> dict[str, Any]:
     for name in _REQUIRED_TEXT:
         if not out[name]:
             raise DatasetError(f"{where}: column {name!r} must not be empty")
-    if out["session_path"] and not os.path.isabs(out["session_path"]):
-        raise DatasetError(f"{where}: session_path {out['session_path']!r} must be absolute")
     if out["hand"] not in HANDS:
         raise DatasetError(f"{where}: hand {out['hand']!r} is not one of {HANDS}")
     if out["label"] not in CLASS_NAMES:
@@ -296,6 +305,31 @@ def decode_metadata(raw: Mapping[bytes, bytes] | Mapping[str, str] | None) -> di
         # Only objects and arrays were JSON-encoded; a bare string stays a string.
         out[key[len("autolabel."):]] = json.loads(value) if value[:1] in "{[" else value
     return out
+
+
+def union_metadata(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> tuple[dict, list[str]]:
+    """Merge two decoded metadata dicts key by key, nested dicts alike.
+
+    What several writers of one dataset (or the datasets of a merge) say about it is their
+    union: ``rig`` holds one entry per session, ``mesh`` one per digit. Where both hold a
+    value for the same key and the values differ, that is a conflict.
+
+    Returns
+    -------
+    (merged, conflicts) : the union (``old``'s value where they conflict), and the dotted keys
+        of the conflicts (``"mesh.index.sha1"``).
+    """
+    merged, conflicts = dict(old), []
+    for key, value in new.items():
+        where = f"{prefix}.{key}" if prefix else str(key)
+        if key not in merged:
+            merged[key] = value
+        elif isinstance(merged[key], dict) and isinstance(value, dict):
+            merged[key], sub = union_metadata(merged[key], value, where)
+            conflicts += sub
+        elif canonical_json(merged[key]) != canonical_json(value):
+            conflicts.append(where)
+    return merged, conflicts
 
 
 def settings_fingerprint(settings: Any) -> str:
