@@ -57,6 +57,7 @@ def cmd_label(args) -> int:
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
         resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
+        session_ids=args.session_id, session_root=args.root,
     )
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
           f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
@@ -202,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="segmenter model file (autolabel segment train) for the sessions without masks/; "
                         "a session with masks/ or masks.npz keeps its own masks")
     s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.add_argument("--session-id", action="append", metavar="ID",
+                   help="the session's id in the dataset, once per session in order (default: the folder name and "
+                        "a hash of rig.json, session.json and the frames)")
+    s.add_argument("--root", help="store session paths relative to this folder (default: the dataset folder)")
     s.set_defaults(func=cmd_label)
 
     s = sub.add_parser("segment", help="train a finger segmenter on masks, or write a session's masks with one",

@@ -29,7 +29,7 @@ from . import __version__
 from . import settings as _settings
 from ._progress import Progress, StageTimes
 from .conventions import VIEWS
-from .datasets import DatasetWriter, make_row, mesh_metadata
+from .datasets import DatasetWriter, assign_session_ids, make_row, mesh_metadata, session_id_of
 from .errors import SessionError, SettingsError
 from .fit import FitSettings, FrameTargets, result_name
 from .init import InitSettings
@@ -109,6 +109,7 @@ class RunSettings:
 def label_chunk(
     session: Session, stems: Sequence[str], masks, mesh: Mesh, settings: LabelSettings = LabelSettings(),
     own: slice = slice(None), run: RunSettings = RunSettings(), problems: Mapping[str, str] | None = None,
+    session_id: str | None = None,
 ) -> tuple[list[dict], dict]:
     """Rows for the frames ``stems[own]`` of consecutive ``stems``, and their refined masks.
 
@@ -126,6 +127,7 @@ def label_chunk(
     settings, run : what decides the labels, and how the run executes.
     problems : ``{stem: reason}`` for frames whose input cannot be used (from
         :meth:`~autolabel.session.MaskSource.masks`): rejected rows with that reason.
+    session_id : the rows' ``session_id``; default :func:`~autolabel.datasets.session_id_of` the session.
 
     Returns
     -------
@@ -133,15 +135,17 @@ def label_chunk(
     """
     track = fit_frames(session, stems, masks, mesh, settings, problems, run.lanes)
     first = session.stems.index(stems[0])
-    return judged_rows(session, track, first, mesh, settings, own)
+    return judged_rows(session, track, first, mesh, settings, own, session_id)
 
 
 def judged_rows(
     session: Session, track: FittedFrames, first: int, mesh: Mesh, settings: LabelSettings, own: slice,
+    session_id: str | None = None,
 ) -> tuple[list[dict], dict]:
     """Judge a fitted track (:func:`autolabel.quality.judge_track`) and make the rows of ``track[own]``.
 
-    ``first`` is the session index of the track's first frame. Returns ``(rows, refined)`` as
+    ``first`` is the session index of the track's first frame; ``session_id`` the rows'
+    (default :func:`~autolabel.datasets.session_id_of` the session). Returns ``(rows, refined)`` as
     :func:`label_chunk` does.
     """
     preps = track.preps
@@ -159,7 +163,8 @@ def judged_rows(
     for i in range(len(preps))[own]:
         p = preps[i]
         base: dict[str, Any] = dict(
-            session=session.name, frame=p.stem, index=first + i, hand=session.hand, digit=session.digit,
+            session=session.name, session_id=session_id or session_id_of(session), frame=p.stem, index=first + i,
+            hand=session.hand, digit=session.digit,
             label=p.label or session.digit, session_path=str(session.path))
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
@@ -207,7 +212,8 @@ class LabelReport:
 def label_sessions(
     sessions: Sequence, out, settings: LabelSettings = LabelSettings(), mesh: Mesh | None = None,
     hand: str | None = None, digit: str | None = None, resume: bool = False, segmenter: Callable | None = None,
-    progress: bool = True, run: RunSettings = RunSettings(),
+    progress: bool = True, run: RunSettings = RunSettings(), session_ids: Sequence[str] | None = None,
+    session_root=None,
 ) -> LabelReport:
     """Label every frame of ``sessions`` into the dataset directory ``out``.
 
@@ -222,31 +228,37 @@ def label_sessions(
     segmenter : a :class:`~autolabel.segment.Segmenter` for sessions without masks.
     progress : print progress to stderr.
     run : how the run executes (:class:`RunSettings`; not stored, never blocks a resume).
+    session_ids : one id per session (``--session-id``); default each session's
+        :func:`~autolabel.datasets.session_id_of`, from its folder name and content. Rows, part files and resume
+        know a session by its id, so two sessions that share a folder name do not collide.
+    session_root : the folder that the dataset stores session paths relative to (``--root``);
+        default the dataset folder. Readers can point it elsewhere (``load(..., root=)``).
     """
     t0 = time.perf_counter()
     times = StageTimes()
     with times("open"):
         opened = [s if isinstance(s, Session) else open_session(s, hand, digit) for s in sessions]
-    names = [s.name for s in opened]
-    if len(set(names)) != len(names):
-        raise SessionError(f"two sessions share a folder name: {names}")
+    ids = assign_session_ids(opened, session_ids)
     meshes = {s.digit: mesh if mesh is not None else builtin(s.digit) for s in opened}
     metadata = {
         "settings": settings.to_json(),
         "mesh": {d: mesh_metadata(m) for d, m in sorted(meshes.items())},
-        "rig": {s.name: s.rig.to_json() for s in opened},
+        "rig": {ids[s.path]: s.rig.to_json() for s in opened},
         "version": __version__,
     }
-    writer = DatasetWriter(out, metadata, resume=resume)
+    infos = {ids[s.path]: {"session": s.name, "session_path": str(s.path), "hand": s.hand, "digit": s.digit}
+             for s in opened}
+    writer = DatasetWriter(out, metadata, resume=resume, sessions=infos, session_root=session_root)
     bar = Progress(sum(len(s.stems) for s in opened)) if progress else None
     accepted = frames = skipped = 0
     try:
         for s in opened:
             fits = None
             n = len(s.stems)
+            sid = ids[s.path]
             for c, start in enumerate(range(0, n, settings.chunk)):
                 end = min(start + settings.chunk, n)
-                if writer.is_done(s.name, c):
+                if writer.is_done(sid, c):
                     skipped += 1
                     if bar:
                         bar.skip(end - start)
@@ -255,13 +267,14 @@ def label_sessions(
                 lo, hi = max(0, start - settings.context), min(n, end + settings.context)
                 track = fits.frames(lo, hi)
                 with times("judge"):
-                    rows, refined = judged_rows(s, track, lo, meshes[s.digit], settings, slice(start - lo, end - lo))
+                    rows, refined = judged_rows(s, track, lo, meshes[s.digit], settings, slice(start - lo, end - lo),
+                                                sid)
                 with times("write"):
                     for row in rows:
                         for j, v in enumerate(VIEWS):
                             if row["frame"] in refined:
-                                row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
-                    writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
+                                row[f"mask_{v}"] = writer.write_mask(sid, v, row["frame"], refined[row["frame"]][j])
+                    writer.write_chunk(sid, c, rows, metadata={"rig": {sid: s.rig.to_json()}})
                 frames += len(rows)
                 accepted += sum(bool(r["accepted"]) for r in rows)
                 if bar:

@@ -152,9 +152,9 @@ def test_refined_masks_written_for_fitted_rows(labelled):
     fitted = truth.present[idx]
     for i in np.flatnonzero(fitted):
         for j, v in enumerate(VIEWS):
-            rel = str(d[f"mask_{v}"][i])
-            assert rel and not Path(rel).is_absolute()
-            m = _read_gray(out / rel)
+            path = Path(str(d[f"mask_{v}"][i]))  # load() gives absolute paths; the files hold them relative
+            assert path.is_absolute() and path.is_relative_to(out)
+            m = _read_gray(path)
             assert m.shape == (256, 256) and set(np.unique(m)) <= {0, 255}
             refined = m > 0
             full = _read_gray(truth.path / "masks" / v / f"{truth.stems[idx[i]]}.png") > 0
@@ -175,8 +175,10 @@ def test_metadata_holds_rig_mesh_settings_version(labelled):
     footer = {k.decode()[len("autolabel."):]: v.decode() for k, v in raw.items() if k.startswith(b"autolabel.")}
     footer = {k: json.loads(v) if v[:1] in "{[" else v for k, v in footer.items()}
     dataset_wide = metadata(out)
-    # Part files and the dataset-wide entry hold the rigs by session name alike.
-    for meta, rig in ((footer, footer["rig"]["tap"]), (dataset_wide, dataset_wide["rig"]["tap"])):
+    # Part files and the dataset-wide entry hold the rigs by session id alike.
+    sid = str(load(out)["session_id"][0])
+    assert sid.startswith("tap-")
+    for meta, rig in ((footer, footer["rig"][sid]), (dataset_wide, dataset_wide["rig"][sid])):
         assert {"rig", "mesh", "settings", "version"} <= set(meta)
         assert meta["version"] == autolabel.__version__
         for v in VIEWS:
