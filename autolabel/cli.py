@@ -177,6 +177,18 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def cmd_merge(args) -> int:
+    """Run ``autolabel merge``: merge datasets into a new one."""
+    from .datasets import merge_datasets
+
+    rep = merge_datasets(args.datasets, args.out, session_root=args.root, resume=args.resume)
+    print(f"wrote {rep.out}: {rep.sessions} sessions, {rep.rows} rows written ({rep.duplicate_chunks} chunks found "
+          f"twice, written once; {rep.skipped_chunks} written before)")
+    if rep.incomplete:
+        print(f"  not finished in their sources (readers warn): {', '.join(rep.incomplete)}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``autolabel`` argument parser, one sub-command per ``cmd_*`` function."""
     p = argparse.ArgumentParser(prog="autolabel", description="3D fingertip labels from two-mirror phone footage.")
@@ -288,6 +300,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", help="comma-separated frame stems (default: the worst fits)")
     s.add_argument("--worst", type=int, default=12)
     s.set_defaults(func=cmd_inspect)
+
+    s = sub.add_parser("merge", help="merge datasets into a new one",
+                       description="Reads DATASET.parquet/ folders (format 2 or 1); writes OUT/ with every session "
+                                   "once (masks copied, session paths relative to OUT or --root). Refuses datasets "
+                                   "of different settings and a session id found twice with different rows.")
+    s.add_argument("datasets", nargs="+", help="dataset folders")
+    s.add_argument("--out", required=True, help="the merged dataset folder (must not exist, unless --resume)")
+    s.add_argument("--root", help="store session paths relative to this folder (default: OUT)")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted merge into --out")
+    s.set_defaults(func=cmd_merge)
     return p
 
 

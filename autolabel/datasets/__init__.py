@@ -11,8 +11,8 @@ every file's key-value metadata (``autolabel.rig``, ``autolabel.mesh``,
 ``autolabel.settings``, ``autolabel.version``). Sessions are identified by ``session_id``
 (:func:`default_session_id`); their folders are stored relative to a root that readers can
 change (:mod:`autolabel.datasets._paths`). Array layouts (``rotation`` (N, 3, 3), ``tip_2d``
-(N, 2, 2) [rear, top], ...) are in :mod:`autolabel.datasets._reader`; mixed two-finger samples
-in :mod:`autolabel.datasets._mixup`.
+(N, 2, 2) [rear, top], ...) are in :mod:`autolabel.datasets._reader`; merging in
+:mod:`autolabel.datasets._merge`; mixed two-finger samples in :mod:`autolabel.datasets._mixup`.
 
 Imports nothing of ``autolabel`` but its version, conventions and errors, so trainers can use
 it without JAX.
@@ -29,6 +29,7 @@ Examples
 
 from ..errors import DatasetError
 from ._export import export_npz, export_parquet
+from ._merge import MergeReport, merge_datasets
 from ._mixup import mixup, mixup_pairs
 from ._reader import DatasetWarning, FrameDataset, iter_batches, label_to_class, load, metadata, read_table
 from ._schema import CLASS_NAMES, FORMAT, SCHEMA, dataset_mesh_arrays, make_row, mesh_metadata
@@ -37,7 +38,7 @@ from ._writer import DatasetWriter
 
 __all__ = [
     "CLASS_NAMES", "FORMAT", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "FrameDataset",
-    "assign_session_ids", "dataset_mesh_arrays", "default_session_id", "export_npz",
-    "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "mesh_metadata",
+    "MergeReport", "assign_session_ids", "dataset_mesh_arrays", "default_session_id", "export_npz",
+    "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "merge_datasets", "mesh_metadata",
     "metadata", "mixup", "mixup_pairs", "read_table", "session_id_of",
 ]
