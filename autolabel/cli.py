@@ -155,24 +155,41 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    """Run ``autolabel export``: write a dataset as one npz or parquet file."""
+    """Run ``autolabel export``: write datasets as one npz, or as parquet (one file or shards)."""
     from .datasets import export_npz, export_parquet
+    from .errors import SettingsError
 
+    first = Path(args.dataset[0])
+    if args.out is None and len(args.dataset) > 1:
+        raise SettingsError("--out is needed to export several datasets as one")
     if args.format == "npz":
-        out = export_npz(args.dataset, args.out or str(Path(args.dataset).with_suffix(".npz")))
+        if args.max_rows_per_file is not None:
+            raise SettingsError("--max-rows-per-file shards parquet exports; an npz export is one file")
+        out = export_npz(args.dataset, args.out or str(first.with_suffix(".npz")), image_size=args.image_size,
+                         accepted_only=args.accepted_only, root=args.root)
     else:
-        default = Path(args.dataset).with_name(Path(args.dataset).stem + "-export.parquet")
-        out = export_parquet(args.dataset, args.out or str(default), images=args.images)
+        suffix = "-export" if args.max_rows_per_file is not None else "-export.parquet"
+        out = export_parquet(args.dataset, args.out or str(first.with_name(first.stem + suffix)), images=args.images,
+                             accepted_only=args.accepted_only, image_size=args.image_size,
+                             max_rows_per_file=args.max_rows_per_file, root=args.root)
     print(f"wrote {out}")
     return 0
 
 
 def cmd_inspect(args) -> int:
     """Run ``autolabel inspect``: write contact sheets, plots and an HTML page of a dataset's fits."""
+    from .errors import SettingsError
     from .report import inspect_dataset
 
+    mesh = None
+    if args.mesh:
+        from .meshes import load_mesh
+
+        if args.tip_vertex is None:
+            raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
+        mesh = load_mesh(args.mesh, args.tip_vertex)
     frames = args.frames.split(",") if args.frames else None
-    index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst)
+    index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst, mesh=mesh)
     print(f"wrote {index}")
     return 0
 
@@ -284,13 +301,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--patterns", action="store_true", help="write the calibration patterns into FOLDER instead")
     s.set_defaults(func=cmd_calibrate)
 
-    s = sub.add_parser("export", help="export a dataset to one npz or parquet file",
-                       description="Reads DATASET.parquet/ and the sessions' views; writes one .npz "
-                                   "(images, masks, poses, class) or one .parquet (images embedded as PNG or by path).")
-    s.add_argument("dataset")
+    s = sub.add_parser("export", help="export datasets to one npz, or to parquet (one file or shards)",
+                       description="Reads DATASET.parquet/ (or several, as one) and the sessions' views; writes one "
+                                   ".npz (images, masks, poses, class) or .parquet (images embedded as PNG or by path; "
+                                   "with --max-rows-per-file a folder of shards that datasets.load_dataset reads).")
+    s.add_argument("dataset", nargs="+")
     s.add_argument("--format", choices=("npz", "parquet"), default="npz")
     s.add_argument("--images", choices=("embed", "path", "none"), default="embed")
     s.add_argument("--out")
+    s.add_argument("--accepted-only", action="store_true", help="export only accepted rows")
+    s.add_argument("--image-size", type=int, metavar="S", help="resize every view to S x S (tip_2d follows)")
+    s.add_argument("--max-rows-per-file", type=int, metavar="N",
+                   help="parquet: write a folder of shards of at most N rows each")
+    s.add_argument("--root", help="the folder the sessions are in now, if they moved since labelling")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("inspect", help="contact sheets, plots and an HTML page of a dataset's fits",
@@ -299,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.add_argument("--frames", help="comma-separated frame stems (default: the worst fits)")
     s.add_argument("--worst", type=int, default=12)
+    s.add_argument("--mesh", help="the phalanx mesh the dataset was labelled with (a dataset that does not store its "
+                                  "own: silhouettes are drawn with this one)")
+    s.add_argument("--tip-vertex", type=int, help="index of the tip vertex of --mesh")
     s.set_defaults(func=cmd_inspect)
 
     s = sub.add_parser("merge", help="merge datasets into a new one",

@@ -1,27 +1,36 @@
-"""Exports: one npz of arrays (with both view images) and one self-contained parquet file.
+"""Exports: one npz of arrays (with both view images), and self-contained parquet (one file or shards).
 
 Both read the view images from ``session_path/views/{rear,top}/<frame>.png`` and the
-refined masks from the dataset's ``_masks`` folder, and check every image against the
-session's view size (``rig.json``), naming the file at fault.
+refined masks from the dataset's ``__masks`` folder, and check every image against the
+session's view size (``rig.json``), naming the file at fault. Either takes one dataset or
+several (read as one, :func:`~autolabel.datasets.read_table`) and a ``root`` for sessions
+that have moved. A parquet export is a dataset too: its ``session_path`` and mask paths are
+relative to the export's folder.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..io import temporary_path
+from ._paths import relative_path
 from ._reader import (
+    PATH_COLUMNS,
     ImageSizes,
-    dataset_root,
+    Source,
+    Sources,
     load_views,
     mask_file,
     png_size,
@@ -30,7 +39,7 @@ from ._reader import (
     table_to_arrays,
     view_image_path,
 )
-from ._schema import CLASS_NAMES, IMAGE_STRUCT, VIEWS, DatasetError, decode_metadata
+from ._schema import CLASS_NAMES, FORMAT, IMAGE_STRUCT, VIEWS, DatasetError, canonical_json, decode_metadata
 
 # Columns whose npz array is reshaped or derived; the rest keep their names and layouts.
 _NPZ_SKIP = ("tip_2d_rear", "tip_2d_top")
@@ -78,23 +87,25 @@ class _NpzStream:
 
 
 def export_npz(
-    dataset: str | os.PathLike,
+    dataset: Sources,
     out_path: str | os.PathLike,
     image_size: int | None = None,
     accepted_only: bool = False,
     compress: bool = False,
+    root: Source | Sequence[Source] | None = None,
 ) -> Path:
     """Write the dataset and both view images as one ``.npz`` (no pickle needed to load it).
 
     Parameters
     ----------
-    dataset : dataset directory or parquet file.
+    dataset : dataset directory or parquet file, or a list of them (read as one).
     out_path : the ``.npz`` file; written to a temporary name and renamed when complete.
     image_size : resize every view to ``S × S`` (images by area averaging, masks nearest);
         ``tip_2d`` is mapped to the resized pixels and ``image_scale`` records the factors.
         ``None`` keeps the native size, which must then be the same for every row.
     accepted_only : export only accepted rows.
     compress : deflate the members (smaller, slower to load).
+    root : where the sessions are now, if they moved (:func:`~autolabel.datasets.read_table`).
 
     Returns
     -------
@@ -104,7 +115,8 @@ def export_npz(
         (N, 2) bool), ``rotation`` (N, 3, 3) f32, ``translation`` (N, 3), ``tip`` (N, 3),
         ``tip_2d`` (N, 2, 2) [view, (u, v)] px, ``class`` (N,) int64 and ``class_names``,
         ``image_scale`` (N, 2, 2) [view, (sx, sy)], every other column under its own name
-        (strings as fixed-width unicode), and ``metadata`` (0-d unicode, JSON).
+        (strings as fixed-width unicode; ``session_path`` absolute), and ``metadata`` (0-d
+        unicode, JSON).
 
     Examples
     --------
@@ -113,10 +125,10 @@ def export_npz(
     (N, 2, 128, 128, 3)
     """
     out_path = Path(out_path)
-    table = read_table(dataset, accepted_only=accepted_only)
+    table = read_table(dataset, accepted_only=accepted_only, root=root)
     arrays = table_to_arrays(table)
     n = table.num_rows
-    root, sizes = dataset_root(dataset), ImageSizes()
+    sizes = ImageSizes()
     if image_size is not None:
         h = w = int(image_size)
     elif n and arrays["session_path"][0]:
@@ -133,7 +145,7 @@ def export_npz(
         has_mask = np.zeros((n, 2), bool)
         scale = np.ones((n, 2, 2), np.float32)
         with stream.begin("images", (n, 2, h, w, 3), np.dtype(np.uint8)) as images:
-            for i, (im, mk, has, sc) in enumerate(load_views(arrays, root, sizes, image_size)):
+            for i, (im, mk, has, sc) in enumerate(load_views(arrays, None, sizes, image_size)):
                 if im.shape[1:3] != (h, w):
                     raise DatasetError(
                         f"{view_image_path(str(arrays['session_path'][i]), VIEWS[0], str(arrays['frame'][i]))}: "
@@ -167,13 +179,30 @@ def export_npz(
     return out_path
 
 
-def _image_column(paths: list[Path | None], embed: bool) -> pa.StructArray:
-    """Hugging Face ``Image`` structs: PNG bytes (``embed``) or null bytes, absolute path."""
-    data = [p.read_bytes() if (embed and p is not None) else None for p in paths]
+def _png_resized(path: Path, size: int, mask: bool) -> bytes:
+    """Read a PNG file and return its image resized to ``size × size`` (area; nearest for a mask) as PNG bytes."""
+    data = np.fromfile(path, np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"{path}: not a readable PNG")
+    image = cv2.resize(image, (size, size), interpolation=cv2.INTER_NEAREST if mask else cv2.INTER_AREA)
+    ok, png = cv2.imencode(".png", image)
+    if not ok:
+        raise DatasetError(f"{path}: PNG encoding failed")
+    return png.tobytes()
+
+
+def _image_column(paths: list[Path | None], embed: bool, size: int | None = None, mask: bool = False) -> pa.StructArray:
+    """Hugging Face ``Image`` structs: PNG bytes (``embed``; resized to ``size``) or null bytes, absolute path."""
+    def data(p: Path | None) -> bytes | None:
+        if not embed or p is None:
+            return None
+        return p.read_bytes() if size is None else _png_resized(p, size, mask)
+
     names = [str(p.absolute()) if p is not None else None for p in paths]
     valid = np.array([p is not None for p in paths], bool)
     return pa.StructArray.from_arrays(
-        [pa.array(data, pa.binary()), pa.array(names, pa.string())],
+        [pa.array([data(p) for p in paths], pa.binary()), pa.array(names, pa.string())],
         fields=list(IMAGE_STRUCT),
         mask=pa.array(~valid),
     )
@@ -185,19 +214,34 @@ def _hf_metadata(columns: list[str]) -> str:
     return json.dumps({"info": {"features": {c: {"_type": "Image"} for c in columns}}})
 
 
+def _relative_paths(part: pa.Table, folder: Path) -> pa.Table:
+    """Make the path columns (absolute, as read) relative to the export's folder."""
+    for name in PATH_COLUMNS:
+        if name in part.column_names:
+            values = [relative_path(v, folder) if v else "" for v in part.column(name).to_pylist()]
+            at = part.column_names.index(name)
+            part = part.set_column(at, part.schema.field(at), pa.array(values, pa.string()))
+    return part
+
+
 def export_parquet(
-    dataset: str | os.PathLike,
+    dataset: Sources,
     out_path: str | os.PathLike,
     images: Literal["embed", "path", "none"] = "embed",
     accepted_only: bool = False,
     rows_per_group: int = 256,
+    image_size: int | None = None,
+    max_rows_per_file: int | None = None,
+    root: Source | Sequence[Source] | None = None,
 ) -> Path:
-    """Write the dataset as one parquet file, optionally carrying the view images.
+    """Write the dataset as parquet, one file or shards, optionally carrying the view images.
 
     Parameters
     ----------
-    dataset : dataset directory or parquet file.
-    out_path : the ``.parquet`` file (written to a temporary name, renamed when complete).
+    dataset : dataset directory or parquet file, or a list of them (read as one).
+    out_path : the ``.parquet`` file; with ``max_rows_per_file``, a folder (created; it must
+        not exist or be empty) of ``data-<i:05d>-of-<n:05d>.parquet`` shards. Written under a
+        temporary name, renamed when complete.
     images : ``"embed"``: add ``image_rear``, ``image_top``, ``mask_rear_image``,
         ``mask_top_image``, each ``struct<bytes: binary, path: string>`` (Hugging Face
         datasets' ``Image`` layout) holding the PNG file's bytes; ``"path"``: the same
@@ -205,47 +249,87 @@ def export_parquet(
         row without a refined mask has a null mask struct.
     accepted_only : export only accepted rows.
     rows_per_group : rows per parquet row group; images are read one group at a time.
+    image_size : resize the embedded images to ``S × S`` (area averaging; masks nearest)
+        and map ``tip_2d_rear``/``tip_2d_top`` to the resized pixels (``u' = (u + 0.5) s -
+        0.5``); the factors go into ``image_scale_rear``/``image_scale_top`` ``(sx, sy)``.
+        Needs ``images="embed"``.
+    max_rows_per_file : shard the export: at most this many rows per file.
+    root : where the sessions are now, if they moved (:func:`~autolabel.datasets.read_table`).
 
     Returns
     -------
     Path
-        ``out_path``; its metadata are the dataset's, plus ``huggingface`` features naming
-        the image columns.
+        ``out_path``; every file's metadata is the dataset's, plus ``huggingface`` features
+        naming the image columns and ``autolabel.export`` (``image_size``, ``accepted_only``).
+
+    Examples
+    --------
+    >>> export_parquet("out/DATASET.parquet", "hf", accepted_only=True, max_rows_per_file=5000)  # doctest: +SKIP
+    >>> datasets.load_dataset("hf", split="train")  # doctest: +SKIP
     """
     if images not in ("embed", "path", "none"):
         raise ValueError(f"images must be 'embed', 'path' or 'none', got {images!r}")
-    out_path = Path(out_path)
-    table = read_table(dataset, accepted_only=accepted_only)
+    if image_size is not None and (images != "embed" or int(image_size) < 1):
+        raise DatasetError(f"image_size={image_size}: resizing needs images='embed' and a size of at least 1 px")
+    if max_rows_per_file is not None and int(max_rows_per_file) < 1:
+        raise DatasetError(f"max_rows_per_file must be at least 1, got {max_rows_per_file}")
+    out_path = Path(out_path).absolute()
+    table = read_table(dataset, accepted_only=accepted_only, root=root)
     table = table.drop_columns([c for c in IMAGE_COLUMNS if c in table.column_names])
     meta = dict(raw_metadata(dataset))
-    meta.pop("autolabel.chunk", None)
-    schema = table.schema
+    for key in ("autolabel.chunk", "autolabel.session_root"):
+        meta.pop(key, None)
+    meta["autolabel.format"] = FORMAT
+    meta["autolabel.export"] = canonical_json({"image_size": image_size, "accepted_only": accepted_only})
+    columns = list(IMAGE_COLUMNS) if images != "none" else []
+    if image_size is not None:
+        columns += [f"image_scale_{v}" for v in VIEWS]
     if images != "none":
-        schema = pa.schema(list(schema) + [pa.field(c, IMAGE_STRUCT) for c in IMAGE_COLUMNS])
         meta["huggingface"] = _hf_metadata(list(IMAGE_COLUMNS))
-    schema = schema.with_metadata(meta)
-    root, sizes = dataset_root(dataset), ImageSizes()
+    schema = pa.schema(list(table.schema) + [pa.field(c, IMAGE_STRUCT if c in IMAGE_COLUMNS else pa.list_(
+        pa.float32(), 2)) for c in columns]).with_metadata(meta)
+    sharded = max_rows_per_file is not None
+    folder = out_path if sharded else out_path.parent
+    if sharded and out_path.exists() and (not out_path.is_dir() or any(out_path.iterdir())):
+        raise DatasetError(f"{out_path}: exists and is not an empty folder; remove it or choose another path")
+    n_files = max(1, math.ceil(table.num_rows / int(max_rows_per_file))) if sharded else 1
+    per_file = int(max_rows_per_file) if sharded else max(table.num_rows, 1)
+    sizes = ImageSizes()
     tmp = temporary_path(out_path)
     try:
-        with pq.ParquetWriter(tmp, schema) as writer:
-            for start in range(0, max(table.num_rows, 1), rows_per_group):
-                part = table.slice(start, rows_per_group)
-                if images != "none":
-                    part = _with_image_columns(part, root, sizes, embed=images == "embed")
-                writer.write_table(part.replace_schema_metadata(meta))
+        if sharded:
+            tmp.mkdir()
+        for k in range(n_files):
+            target = tmp / f"data-{k:05d}-of-{n_files:05d}.parquet" if sharded else tmp
+            rows = table.slice(k * per_file, per_file)
+            with pq.ParquetWriter(target, schema) as writer:
+                for start in range(0, max(rows.num_rows, 1), rows_per_group):
+                    part = rows.slice(start, rows_per_group)
+                    if images != "none":
+                        part = _with_image_columns(part, sizes, images == "embed", image_size)
+                    part = _relative_paths(part, folder)
+                    writer.write_table(part.select(schema.names).cast(schema))
+        if sharded and out_path.is_dir():
+            out_path.rmdir()
         os.replace(tmp, out_path)
     except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
         tmp.unlink(missing_ok=True)
         raise
     return out_path
 
 
-def _with_image_columns(part: pa.Table, root: Path, sizes: ImageSizes, embed: bool) -> pa.Table:
-    """``part`` plus the four image struct columns, every file's size checked from its header."""
+def _with_image_columns(part: pa.Table, sizes: ImageSizes, embed: bool, image_size: int | None) -> pa.Table:
+    """``part`` plus the image struct columns, every file's size checked from its header.
+
+    With ``image_size``, the images are resized, ``tip_2d_*`` mapped to the new pixels and
+    ``image_scale_*`` added.
+    """
     frames = part.column("frame").to_pylist()
     session_paths = part.column("session_path").to_pylist()
     for view in VIEWS:
-        views, masks = [], []
+        views, masks, scales = [], [], []
         for frame, sp, rel in zip(frames, session_paths, part.column(f"mask_{view}").to_pylist(), strict=True):
             if not sp:
                 raise DatasetError(f"frame {frame!r}: empty session_path, cannot find its {view} image")
@@ -253,11 +337,24 @@ def _with_image_columns(part: pa.Table, root: Path, sizes: ImageSizes, embed: bo
             size = png_size(path)
             sizes.check(path, sp, view, size)
             views.append(path)
-            mpath = mask_file(root, rel or "")
+            mpath = mask_file(None, rel or "")
             if mpath is not None and (msize := png_size(mpath)) != size:
                 w, h = msize
                 raise DatasetError(f"{mpath}: mask is {w}x{h} px, view image {size[0]}x{size[1]}")
             masks.append(mpath)
-        part = part.append_column(pa.field(f"image_{view}", IMAGE_STRUCT), _image_column(views, embed))
-        part = part.append_column(pa.field(f"mask_{view}_image", IMAGE_STRUCT), _image_column(masks, embed))
-    return part.select(list(part.column_names[: -4]) + list(IMAGE_COLUMNS))
+            scales.append((1.0, 1.0) if image_size is None else (image_size / size[0], image_size / size[1]))
+        part = part.append_column(pa.field(f"image_{view}", IMAGE_STRUCT), _image_column(views, embed, image_size))
+        part = part.append_column(pa.field(f"mask_{view}_image", IMAGE_STRUCT),
+                                  _image_column(masks, embed, image_size, mask=True))
+        if image_size is not None:
+            scale = np.asarray(scales, np.float32).reshape(-1, 2)
+            name = f"tip_2d_{view}"
+            uv = np.asarray(table_to_arrays(part.select([name]))[name], np.float32)
+            # Pixel centres are at integer coordinates, so scaling pivots on the pixel corner -0.5.
+            moved = ((uv + 0.5) * scale - 0.5).astype(np.float32)
+            at = part.column_names.index(name)
+            part = part.set_column(at, part.schema.field(at), pa.FixedSizeListArray.from_arrays(
+                pa.array(moved.reshape(-1), pa.float32()), 2))
+            part = part.append_column(pa.field(f"image_scale_{view}", pa.list_(pa.float32(), 2)),
+                                      pa.FixedSizeListArray.from_arrays(pa.array(scale.reshape(-1), pa.float32()), 2))
+    return part
