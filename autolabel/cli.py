@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("label", help="label sessions into a dataset",
                        description="Reads SESSION/rig.json, session.json, frames/ or views/{rear,top}/, optional "
                                    "masks/{rear,top}/; writes DATASET.parquet/ (one part file per finished chunk, "
-                                   "refined masks under _masks/). Crash-safe; --resume continues.")
+                                   "refined masks under __masks/). Crash-safe; --resume continues.")
     s.add_argument("sessions", nargs="+", help="session folders")
     s.add_argument("--out", required=True, help="dataset directory to write (DATASET.parquet)")
     s.add_argument("--mesh", help="phalanx mesh file (PLY/OBJ/STL/GLB) instead of the built-in one")
