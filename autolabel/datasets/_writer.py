@@ -298,8 +298,9 @@ class DatasetWriter:
                 self._remove_stale_temporaries()
                 infos = _session_infos(sessions)
                 known = read_session_manifests(self.root) if infos else {}
+                listing = [p.name for p in self.root.iterdir()] if infos else None
                 for session, info in infos.items():
-                    self._claim(session, info, known)
+                    self._claim(session, info, known, listing)
                 if not self._created:  # a writer that cannot have its sessions does not join
                     self._write_dataset_manifest(manifest)
         except BaseException:
@@ -398,8 +399,12 @@ class DatasetWriter:
 
     # -- sessions -------------------------------------------------------------------------
     def _claim(self, session: str, info: Mapping[str, Any] | None = None,
-               known: Mapping[str, Mapping[str, Any]] | None = None) -> _Session:
-        """Lock a session, read what of it is finished, remove its leftovers; once per session."""
+               known: Mapping[str, Mapping[str, Any]] | None = None, listing: list[str] | None = None) -> _Session:
+        """Lock a session, read what of it is finished, remove its leftovers; once per session.
+
+        ``known`` (the session manifests) and ``listing`` (the dataset folder's names) save
+        reading them again for every session a writer claims at once.
+        """
         if session in self._sessions:
             return self._sessions[session]
         check_session_id(session, f"{self.root}: session id")
@@ -418,7 +423,7 @@ class DatasetWriter:
                 # A listed part that has gone missing or no longer reads back whole is recomputed.
                 if _reads_back(self.root / entry["file"], int(entry.get("rows", -1))):
                     chunks[int(entry["chunk"])] = entry
-            self._remove_leftovers(session, {e["file"] for e in chunks.values()})
+            self._remove_leftovers(session, {e["file"] for e in chunks.values()}, listing)
             info = {k: v for k, v in (info or {}).items() if k in _INFO_KEYS and v not in (None, "")}
             if "session_path" in info:
                 info["session_path"] = self._stored_path(str(info["session_path"]))
@@ -459,17 +464,17 @@ class DatasetWriter:
                     f"{other!r} to continue that one"
                 )
 
-    def _remove_leftovers(self, session: str, listed: set[str]) -> None:
+    def _remove_leftovers(self, session: str, listed: set[str], names: list[str] | None = None) -> None:
         """Delete the session's temporary files and the parts its manifest does not list.
 
         Called holding the session's lock: whatever of the session is not listed was left
         by a writer that died, and nothing else is touched.
         """
         safe = safe_name(session)
-        for path in self.root.iterdir():
-            tmp = parse_temporary(path.name)
-            if part_session(tmp.final if tmp else path.name) == safe and (tmp is not None or path.name not in listed):
-                path.unlink(missing_ok=True)
+        for name in names if names is not None else [p.name for p in self.root.iterdir()]:
+            tmp = parse_temporary(name)
+            if part_session(tmp.final if tmp else name) == safe and (tmp is not None or name not in listed):
+                (self.root / name).unlink(missing_ok=True)
         masks = self.root / MASKS_DIR / safe
         for path in masks.rglob(".*") if masks.is_dir() else ():
             if parse_temporary(path.name) is not None:
