@@ -418,7 +418,10 @@ def without_broad_parts(
     The parts that a disc of radius ``half_width_px`` fits into (a morphological opening)
     are removed, and of what is left the component holding, or nearest, ``hint_uv`` is kept,
     else the largest. A finger is narrower than the disc everywhere, so a mask of a finger
-    alone comes back whole.
+    alone comes back whole. The opening is computed with two exact Euclidean distance
+    transforms (erosion: pixels farther than the radius from the background; dilation: pixels
+    within it of what is left), which costs the same at any radius, where a structuring
+    element of a palm's size costs tens of milliseconds; the image border is not background.
 
     Parameters
     ----------
@@ -431,14 +434,22 @@ def without_broad_parts(
     Returns
     -------
     (mask, removed) : the mask, and how many pixels were removed.
+
+    Examples
+    --------
+    >>> m = np.zeros((60, 90), bool); m[24:32, 2:50] = True; m[10:50, 50:88] = True
+    >>> out, removed = without_broad_parts(m, 8.0, 50)
+    >>> bool(out[24:32, 2:40].all()), bool(out[20:40, 60:80].any()), removed > 1000
+    (True, False, True)
     """
-    r = int(np.ceil(half_width_px))
-    if r < 1:
+    r = float(half_width_px)
+    if not (np.isfinite(r) and r >= 1.0):
         return mask, 0
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    broad = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, disc).astype(bool)
-    if not broad.any():
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    core = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > r
+    if not core.any():
         return mask, 0
+    broad = cv2.distanceTransform((~core).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= r
     narrow, _ = clean_mask(mask & ~broad, 0, 1.0, hint_uv)
     if narrow.sum() < min_area_px:
         return mask, 0
