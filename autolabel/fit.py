@@ -36,7 +36,7 @@ import lineax as lx
 import optimistix as optx
 
 from .errors import SettingsError
-from .losses import FitProblem, LossSettings, ViewTargets
+from .losses import FitProblem, LossSettings, TouchTarget, ViewTargets
 from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, so3_log
 
@@ -171,12 +171,14 @@ class FrameTargets(eqx.Module):
     init : the geometric initial pose (:func:`autolabel.init.geometric_init`).
     valid : ``()`` bool, False for frames not to be fitted (padding, no finger).
     init_loss : ``()`` the first stage's loss at ``init``.
+    touch : the frame's touch, for the touch term of the loss, or None (no touch term).
     """
 
     views: ViewTargets
     init: Pose
     valid: jax.Array
     init_loss: jax.Array
+    touch: TouchTarget | None = None
 
 
 class FitOutput(eqx.Module):
@@ -334,7 +336,7 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
 
     def step(carry, frame: FrameTargets):
         prev, prev_ok, before, before_ok = carry
-        problem = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
+        problem = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette, frame.touch)
         # The previous frame's orientation (turned on at the rate it turned from the frame
         # before, with settings.tracking.predict == "velocity"), moved so that its tip sits
         # where this frame's views put it (the geometric initialisation's tip).
@@ -343,7 +345,9 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
             turning = prev_ok & before_ok
             R = jnp.where(turning, R @ before.rotation.T @ R, R)
         tracked = Pose(so3_log(R), frame.init.apply(mesh.tip) - R @ mesh.tip)
-        warm = prev_ok & (problem.loss(tracked) <= settings.tracking.warm_margin * frame.init_loss)
+        # Scored as the initialisation was, without the touch term.
+        unscored = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
+        warm = prev_ok & (unscored.loss(tracked) <= settings.tracking.warm_margin * frame.init_loss)
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, frame.init)
 
         def run_solve(_):

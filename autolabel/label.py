@@ -29,19 +29,21 @@ from . import __version__
 from . import settings as _settings
 from ._progress import Progress, StageTimes
 from .conventions import VIEWS
-from .datasets import DatasetWriter, make_row, mesh_metadata
+from .datasets import DatasetWriter, make_row, mesh_metadata, metadata
 from .errors import SessionError, SettingsError
 from .fit import FitSettings, FrameTargets, result_name
 from .init import InitSettings
 from .losses import FitProblem
 from .meshes import Mesh, MeshArrays, builtin
-from .quality import QualitySettings, judge_track
+from .quality import QualitySettings, touch_reasons
 from .rasterizer import Pose
+from .scale import FingerScaleSettings, estimate_scale
 from .session import MaskSource, Session, open_session
 from .smooth import SmoothSettings, smooth_rotations
 from .targets import FramePrep, frame_targets, prepare_frame
 from .tips import TipSettings
-from .track import FittedFrames, SessionFits, fit_frames
+from .touches import TouchSummary, contact_point, summarize_touches, touch_errors
+from .track import FittedFrames, SessionFits, fit_frames, judge_fits
 
 __all__ = [
     "FrameProblem", "LabelReport", "LabelSettings", "RunSettings", "frame_problem", "judged_rows", "label_chunk",
@@ -64,6 +66,8 @@ class LabelSettings:
     context : frames fitted beyond each end of a chunk, so that smoothing and the trend and
         jump checks are two-sided at chunk edges as everywhere else (at least the largest
         smoothing half-window). Their fits serve as neighbours only.
+    finger_scale : the size of each session's finger relative to the mesh, fixed or
+        estimated (:mod:`autolabel.scale`).
     """
 
     fit: FitSettings = FitSettings()
@@ -73,6 +77,7 @@ class LabelSettings:
     smooth: SmoothSettings = SmoothSettings()
     chunk: int = 32
     context: int = 6
+    finger_scale: FingerScaleSettings = FingerScaleSettings()
 
     def __post_init__(self):
         if self.chunk < 1:
@@ -145,33 +150,35 @@ def judged_rows(
     :func:`label_chunk` does.
     """
     preps = track.preps
-    tips_2d = np.stack([p.tips for p in preps])
-    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
-    failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
-    tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
-    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
-                          session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]))
+    verdict, fitted, tip_err = judge_fits(session, track, settings)
     R = track.rotation
     R_out = smooth_rotations(R, verdict.smoothed, verdict.half_window, settings.smooth.order, fill=True)
     R_out = np.where(fitted[:, None, None], R_out, R)
     t_out = verdict.tips - R_out @ np.asarray(mesh.tip, np.float64)
+    touch = np.stack([p.touch_mm for p in preps])
+    contact = np.full(touch.shape, np.nan)
+    posed = np.asarray(mesh.vertices, np.float64) @ R_out[fitted].transpose(0, 2, 1) + t_out[fitted, None]
+    contact[fitted] = contact_point(posed)
+    touch_err, touch_height = touch_errors(contact, touch)
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
         base: dict[str, Any] = dict(
             session=session.name, frame=p.stem, index=first + i, hand=session.hand, digit=session.digit,
-            label=p.label or session.digit, session_path=str(session.path))
+            label=p.label or session.digit, session_path=str(session.path), touch=touch[i])
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))
             continue
         reasons = verdict.reasons[i] if fitted[i] else ["solver: non-finite pose"]
+        off_touch = touch_reasons(touch_err[i], touch_height[i], settings.quality)
         rows.append(make_row(
             **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=verdict.tips[i], tip_fit=track.tip[i],
             tip_2d_rear=p.tips[0], tip_2d_top=p.tips[1], iou_rear=track.iou[i, 0], iou_top=track.iou[i, 1],
             loss=float(track.loss[i]), steps=int(track.steps[i]), tip_error_2d_rear=float(tip_err[i, 0]),
-            tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(verdict.accepted[i]), reason="; ".join(reasons),
-            result=result_name(track.result[i]),
+            tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(verdict.accepted[i]) and not off_touch,
+            reason="; ".join(reasons + off_touch), result=result_name(track.result[i]), contact=contact[i],
+            touch_error_mm=float(touch_err[i]), touch_height_mm=float(touch_height[i]),
         ))
     refined = {p.stem: p.refined for p in preps[own] if p.refined}
     return rows, refined
@@ -193,7 +200,11 @@ class LabelReport:
     seconds : the run's wall-clock time.
     stage_seconds : where that time went: ``open`` (sessions, preprocessing), ``masks``
         (reading views and masks, segmenting), ``tips``, ``targets`` (targets and starts),
-        ``fit``, ``measure``, ``judge`` and ``write``.
+        ``fit``, ``measure``, ``judge``, ``write`` and ``scale`` (the finger-scale steps).
+    touches : how the rows written agree with the sessions' touches, or None where no
+        fitted row has a touch down.
+    finger_scales : ``{session: finger_scale metadata}`` of the sessions labelled in this run:
+        ``scale``, ``estimated``, and for an estimate its ``frames``, ``steps``, ``curvature``.
     """
 
     out: Path
@@ -202,6 +213,15 @@ class LabelReport:
     skipped_chunks: int
     seconds: float
     stage_seconds: Mapping[str, float] = field(default_factory=dict)
+    touches: TouchSummary | None = None
+    finger_scales: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def scale_summary(self) -> str:
+        """One line on the finger scales (``""`` where every session used the mesh as it is)."""
+        parts = [f"{name} {entry['scale']:.3f}" + (f" (estimated from {entry['frames']} frames)"
+                                                    if entry.get("estimated") else " (fixed)")
+                 for name, entry in self.finger_scales.items() if entry.get("estimated") or entry["scale"] != 1.0]
+        return "finger scale: " + ", ".join(parts) if parts else ""
 
 
 def label_sessions(
@@ -240,9 +260,11 @@ def label_sessions(
     writer = DatasetWriter(out, metadata, resume=resume)
     bar = Progress(sum(len(s.stems) for s in opened)) if progress else None
     accepted = frames = skipped = 0
+    scales: dict[str, dict] = {}
+    touched: list[dict] = []
     try:
         for s in opened:
-            fits = None
+            fits = mesh = None
             n = len(s.stems)
             for c, start in enumerate(range(0, n, settings.chunk)):
                 end = min(start + settings.chunk, n)
@@ -251,25 +273,49 @@ def label_sessions(
                     if bar:
                         bar.skip(end - start)
                     continue
-                fits = fits or SessionFits(s, MaskSource(s, segmenter), meshes[s.digit], settings, run.lanes, times)
+                if fits is None or mesh is None:
+                    source = MaskSource(s, segmenter)
+                    scales[s.name] = _finger_scale(s, writer, source, meshes[s.digit], settings, run, times)
+                    factor = scales[s.name]["scale"]
+                    mesh = meshes[s.digit] if factor == 1.0 else meshes[s.digit].scaled(factor)
+                    fits = SessionFits(s, source, mesh, settings, run.lanes, times)
                 lo, hi = max(0, start - settings.context), min(n, end + settings.context)
                 track = fits.frames(lo, hi)
                 with times("judge"):
-                    rows, refined = judged_rows(s, track, lo, meshes[s.digit], settings, slice(start - lo, end - lo))
+                    rows, refined = judged_rows(s, track, lo, mesh, settings, slice(start - lo, end - lo))
                 with times("write"):
                     for row in rows:
                         for j, v in enumerate(VIEWS):
                             if row["frame"] in refined:
                                 row[f"mask_{v}"] = writer.write_mask(s.name, v, row["frame"], refined[row["frame"]][j])
-                    writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()}})
+                    writer.write_chunk(s.name, c, rows, metadata={"rig": {s.name: s.rig.to_json()},
+                                                                  "finger_scale": {s.name: scales[s.name]}})
                 frames += len(rows)
                 accepted += sum(bool(r["accepted"]) for r in rows)
+                touched += [r for r in rows if np.isfinite(r["touch_error_mm"])]
                 if bar:
                     bar.update(end - start, f"{s.name}: {accepted}/{frames} accepted")
         writer.finish()
     finally:
         writer.close()
-    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0, dict(times.seconds))
+    touches = summarize_touches(*(np.array([r[k] for r in touched], float).reshape(-1)
+                                  for k in ("touch_error_mm", "touch_height_mm", "accepted"))) if touched else None
+    return LabelReport(Path(out), frames, accepted, skipped, time.perf_counter() - t0, dict(times.seconds), touches,
+                       scales)
+
+
+def _finger_scale(session: Session, writer: DatasetWriter, source: MaskSource, mesh: Mesh, settings: LabelSettings,
+                  run: RunSettings, times: StageTimes) -> dict[str, Any]:
+    """Return a session's ``finger_scale`` metadata: fixed, estimated, or as its finished chunks were labelled."""
+    fs = settings.finger_scale
+    if not fs.estimate:
+        return {"scale": fs.scale, "estimated": False}
+    if any(name == session.name for name, _ in writer.done_chunks()):
+        # A resumed session keeps the scale of the chunks already written.
+        stored = metadata(writer.root, session=session.name).get("finger_scale", {}).get(session.name)
+        if stored is not None:
+            return stored
+    return estimate_scale(session, source, mesh, settings, run.lanes, times).to_json()
 
 
 @dataclass
@@ -316,10 +362,12 @@ def frame_problem(
                          settings.tips)
     if prep.reason:
         raise SessionError(f"{session.path}: frame {stem} is not fitted: {prep.reason}")
+    if session.touches is not None:
+        prep.touch_mm = session.touches.at(stem)
     arrays = MeshArrays.from_mesh(mesh)
     frames: FrameTargets = frame_targets([prep], session.rig, session.hand, session.digit, arrays, settings.fit,
                                          settings.init)
     first = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
     problem = FitProblem(arrays, session.rig.stacked(VIEWS), first(frames.views), settings.fit.stage_losses()[0],
-                         settings.fit.silhouette)
+                         settings.fit.silhouette, first(frames.touch))
     return FrameProblem(stem, prep, problem, first(frames.init))

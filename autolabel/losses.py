@@ -1,4 +1,4 @@
-"""The paper's losses (section 3.3, equations 1–5) as residual vectors and as a scalar.
+"""The paper's losses (section 3.3, equations 1–5), and a touch term, as residual vectors and as a scalar.
 
 Per view ``v`` with rendered soft silhouette ``m_proj``, refined mask ``m_est`` and 2D tip
 ``t``::
@@ -8,9 +8,12 @@ Per view ``v`` with rendered soft silhouette ``m_proj``, refined mask ``m_est`` 
     L_dist = ‖m_proj^x − m_est^x‖² / W + ‖m_proj^y − m_est^y‖² / H            (3)
     L_tips = ‖Tip_proj − t‖²                                                  (4)
     L      = Σ_v L_sil + α L_dist + β L_tips                                  (5)
+    L_touch = ‖contact − touch‖²   (beyond the paper; 0 unless asked for)     (6)
 
-with ``m^x``, ``m^y`` the column and row sums over the whole ``W × H`` view. Every term is a
-sum of squares, so :meth:`FitProblem.residuals` returns the vector ``r`` with
+with ``m^x``, ``m^y`` the column and row sums over the whole ``W × H`` view. At a frame
+with a touch down, (6) adds ``touch_per_mm2 · L_touch``: the posed mesh's contact point
+(:func:`autolabel.touches.contact_point`) against the touch on the screen (:class:`TouchTarget`).
+Every term is a sum of squares, so :meth:`FitProblem.residuals` returns the vector ``r`` with
 ``L = ‖r‖² + c``; the constant ``c`` (mask mass outside the rendered window, where
 ``m_proj = 0``) is carried in :class:`ViewTargets` so that :meth:`FitProblem.loss` is the
 paper's ``L`` exactly.
@@ -37,9 +40,10 @@ from jaxtyping import Array, Float
 from .errors import SettingsError
 from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, project, soft_silhouette
+from .touches import contact_point
 
-__all__ = ["FitProblem", "LossSettings", "ViewTargets", "choose_window", "matched_target", "prepare_view",
-           "view_residuals", "view_target_arrays", "weight_map"]
+__all__ = ["FitProblem", "LossSettings", "TouchTarget", "ViewTargets", "choose_window", "matched_target",
+           "prepare_view", "touch_target", "view_residuals", "view_target_arrays", "weight_map"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,8 @@ class LossSettings:
         the distal phalanx is exactly what the cut guesses, and fitting the cut's arc
         tilted the fits by ~8° and moved tips by ~0.5 mm on synthetic sessions.
         ``None`` fits the refined mask everywhere, as the paper does.
+    touch_per_mm2 : weight of the touch term (6), per mm², at frames with a touch down; 0
+        leaves it out (the targets then carry no touches, and the fits are today's).
     """
 
     alpha: float = 1.0
@@ -75,8 +81,11 @@ class LossSettings:
     target: str = "matched"
     uncertain_beyond: float | None = 0.8
     beta_vertex: float | None = None
+    touch_per_mm2: float = 0.0
 
     def __post_init__(self):
+        if not self.touch_per_mm2 >= 0.0:
+            raise SettingsError(f"touch_per_mm2 must be >= 0, got {self.touch_per_mm2}")
         if self.weight not in ("paper", "tip"):
             raise SettingsError(f"weight must be 'paper' or 'tip', got {self.weight!r}")
         if self.target not in ("matched", "binary"):
@@ -284,6 +293,26 @@ def view_residuals(
     return jnp.concatenate([sil, dist, tip])
 
 
+class TouchTarget(eqx.Module):
+    """Where one frame's touch says the finger meets the screen (leading axes allowed).
+
+    Attributes
+    ----------
+    point : ``(3,)`` the touch on the screen, phone frame (mm); 0 where there is none.
+    valid : ``()`` 1.0 at a frame with a touch down, else 0.0.
+    """
+
+    point: Float[Array, " 3"]
+    valid: Float[Array, ""]
+
+
+def touch_target(point_mm) -> dict[str, np.ndarray]:
+    """:class:`TouchTarget` fields of touch points ``(..., 3)`` mm, NaN where a frame has none (NumPy)."""
+    p = np.asarray(point_mm, np.float32)
+    ok = np.all(np.isfinite(p), axis=-1)
+    return dict(point=np.where(ok[..., None], p, 0.0).astype(np.float32), valid=ok.astype(np.float32))
+
+
 class FitProblem(eqx.Module):
     """One frame's fitting problem: the mesh, the views' cameras and targets, and the loss.
 
@@ -298,6 +327,7 @@ class FitProblem(eqx.Module):
     targets : the views' targets, stacked the same way ``(V, ...)``.
     settings : the loss weights (static).
     silhouette : how silhouettes are rendered (static).
+    touch : the frame's touch (term (6)), or None: no touch term.
 
     Examples
     --------
@@ -310,10 +340,11 @@ class FitProblem(eqx.Module):
     targets: ViewTargets
     settings: LossSettings = eqx.field(static=True)
     silhouette: SilhouetteSettings = eqx.field(static=True)
+    touch: TouchTarget | None = None
 
     def with_settings(self, settings: LossSettings, silhouette: SilhouetteSettings | None = None) -> FitProblem:
         """Return the same problem with other loss weights (and silhouette settings)."""
-        return FitProblem(self.mesh, self.cameras, self.targets, settings, silhouette or self.silhouette)
+        return FitProblem(self.mesh, self.cameras, self.targets, settings, silhouette or self.silhouette, self.touch)
 
     def render(self, pose: Pose) -> tuple[Float[Array, "V S S"], Float[Array, "V 2"]]:
         """Each view's soft silhouette in its window and its projected tip vertex."""
@@ -322,7 +353,11 @@ class FitProblem(eqx.Module):
     def residuals(self, pose: Pose) -> Float[Array, " R"]:
         """All residuals of equation (5), the views one after the other."""
         A, tip_uv = self.render(pose)
-        return jax.vmap(lambda a, u, t: view_residuals(a, u, t, self.settings))(A, tip_uv, self.targets).ravel()
+        r = jax.vmap(lambda a, u, t: view_residuals(a, u, t, self.settings))(A, tip_uv, self.targets).ravel()
+        if self.touch is None:
+            return r
+        gap = contact_point(pose.apply(self.mesh.vertices)) - self.touch.point
+        return jnp.concatenate([r, math.sqrt(self.settings.touch_per_mm2) * self.touch.valid * gap])
 
     def loss(self, pose: Pose) -> Float[Array, ""]:
         """Compute the scalar general loss ``L`` of equation (5), constants included."""

@@ -25,7 +25,8 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "quality_reasons"]
+__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "quality_reasons",
+           "touch_reasons"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,10 @@ class QualitySettings:
         0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
         most this far apart (RMS, mm); farther, the views found different things.
+    max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
+        contact point may lie at most this far from the touch on the screen (in its plane),
+        and at most this far above or below the screen (:func:`touch_reasons`); None: not
+        checked.
     """
 
     min_iou: float = 0.3
@@ -77,6 +82,8 @@ class QualitySettings:
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
     max_ray_gap_mm: float = 10.0
+    max_touch_error_mm: float | None = None
+    max_touch_height_mm: float | None = None
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -156,6 +163,23 @@ def quality_reasons(
     max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
     if jump_mm > max_jump:
         reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
+    return reasons
+
+
+def touch_reasons(error_mm: float, height_mm: float, q: QualitySettings) -> list[str]:
+    """Why a label disagrees with its frame's touch (empty: it agrees, or the frame has no touch).
+
+    Parameters
+    ----------
+    error_mm, height_mm : :func:`autolabel.touches.touch_errors` of the label's contact point
+        (NaN: no touch, passes).
+    q : the thresholds ``max_touch_error_mm`` and ``max_touch_height_mm``.
+    """
+    reasons = []
+    if q.max_touch_error_mm is not None and error_mm > q.max_touch_error_mm:
+        reasons.append(f"touch error {error_mm:.1f} mm > {q.max_touch_error_mm}")
+    if q.max_touch_height_mm is not None and abs(height_mm) > q.max_touch_height_mm:
+        reasons.append(f"touching {height_mm:+.1f} mm off the screen (at most {q.max_touch_height_mm})")
     return reasons
 
 

@@ -79,6 +79,17 @@ class PhoneGeometry:
         p = self.mm_per_px
         return np.stack([o[0] + p[0] * xy[..., 0], o[1] - p[1] * xy[..., 1], np.full(xy.shape[:-1], o[2])], -1)
 
+    def phone_to_screen(self, xyz_mm) -> np.ndarray:
+        """Screen pixel coordinates ``(..., 2)`` of phone-frame points ``(..., 3)`` mm (their ``z`` is ignored).
+
+        The inverse of :meth:`screen_to_phone` on the screen's plane: a point off the plane
+        gets the pixel below (or above) it.
+        """
+        xyz = np.asarray(xyz_mm, float)
+        o = np.asarray(self.screen_origin_mm, float)
+        p = self.mm_per_px
+        return np.stack([(xyz[..., 0] - o[0]) / p[0], (o[1] - xyz[..., 1]) / p[1]], -1)
+
     @property
     def screen_corners_mm(self) -> np.ndarray:
         """``(4, 3)`` the screen's outer corners: top-left, top-right, bottom-right, bottom-left."""

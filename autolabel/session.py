@@ -19,6 +19,7 @@ from .io import list_images, read_json, read_rgb
 from .preprocess import FrameError, preprocess_session
 from .rig import Rig, check_rig, load_rig
 from .segment import BackgroundSkinSegmenter, load_masks, run_segmenter
+from .touches import FrameTouches, session_touches
 
 __all__ = ["FrameInputs", "MaskSource", "Session", "SessionError", "open_session"]
 
@@ -43,6 +44,8 @@ class Session:
     has_masks : whether the session has external masks (``masks/`` or ``masks.npz``).
     bad_frames : frames that cannot be used, with the reason (a raw frame that could not be
         read or has another size): they get a rejected row, not a fit.
+    touches : the touch at each frame (``touches.csv``, :mod:`autolabel.touches`), or None
+        where the session has no touch log.
     """
 
     path: Path
@@ -55,6 +58,7 @@ class Session:
     no_finger_frames: tuple[str, ...] = ()
     has_masks: bool = False
     bad_frames: Mapping[str, str] = field(default_factory=dict)
+    touches: FrameTouches | None = None
 
 
 def open_session(path, hand: str | None = None, digit: str | None = None, preprocess: bool = True) -> Session:
@@ -73,7 +77,8 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
     SessionError, RigError
         naming the file: missing or malformed ``rig.json``/``session.json``, a rig whose views
         cannot be the two mirrors', no frames, views that belong to no raw frame, masks for
-        one view only. A frame with a view missing is a bad frame, not an error.
+        one view only, a ``touches.csv`` or ``frame_times.csv`` that cannot be read (naming the
+        line). A frame with a view missing is a bad frame, not an error.
     """
     path = Path(path)
     if not path.is_dir():
@@ -120,9 +125,10 @@ def open_session(path, hand: str | None = None, digit: str | None = None, prepro
             missing = [v for v in VIEWS if v not in present]
             raise SessionError(f"{path / 'masks'}: has {present or 'no view folders'} but not {missing}: give every "
                                "view's masks, or remove masks/ to use a segmenter")
+    fps = meta.get("fps", 30.0)
     return Session(
-        path.absolute(), path.name, rig, hand, digit, all_stems, meta.get("fps", 30.0),
-        tuple(meta.get("no_finger_frames", ())), has_masks, bad,
+        path.absolute(), path.name, rig, hand, digit, all_stems, fps,
+        tuple(meta.get("no_finger_frames", ())), has_masks, bad, session_touches(path, all_stems, fps, rig.phone),
     )
 
 

@@ -20,7 +20,7 @@ from .conventions import VIEWS
 from .fit import FitSettings, FrameTargets
 from .geometry import triangulate
 from .init import InitSettings, default_axis, geometric_init
-from .losses import ViewTargets, view_target_arrays
+from .losses import TouchTarget, ViewTargets, touch_target, view_target_arrays
 from .meshes import Mesh, MeshArrays
 from .rig import Rig
 from .segment import is_no_finger, skin_likelihood
@@ -49,6 +49,8 @@ class FramePrep:
         (changed background, screen content). NaN without view images.
     ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
         found different things. NaN where not triangulated.
+    touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
+        none (:class:`autolabel.touches.FrameTouches`).
     """
 
     stem: str
@@ -62,6 +64,7 @@ class FramePrep:
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
     skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     ray_gap_mm: float = float("nan")
+    touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 def prepare_frame(
@@ -115,7 +118,11 @@ def frame_targets(
     preps: Sequence[FramePrep], rig: Rig, hand: str, digit: str, mesh: MeshArrays,
     fit: FitSettings = FitSettings(), init: InitSettings = InitSettings(),
 ) -> FrameTargets:
-    """Build the fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity."""
+    """Build the fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity.
+
+    The frames' touches (:attr:`FramePrep.touch_mm`) become targets where the loss weighs
+    them (``fit.loss.touch_per_mm2 > 0``).
+    """
     sil = fit.silhouette
     views = []
     for p in preps:
@@ -135,4 +142,7 @@ def frame_targets(
     axes_uv = np.stack([p.axes for p in preps])
     start, start_loss = geometric_init(mesh, rig, views, tips_uv, axes_uv, ok,
                                        default_axis(hand, digit), fit, init)
-    return FrameTargets(views, start, jnp.asarray(ok), start_loss)
+    touch = None
+    if fit.loss.touch_per_mm2 > 0:
+        touch = TouchTarget(**jax.device_put(touch_target(np.stack([p.touch_mm for p in preps]))))
+    return FrameTargets(views, start, jnp.asarray(ok), start_loss, touch)

@@ -19,13 +19,13 @@ import numpy as np
 
 from ._progress import StageTimes
 from .conventions import VIEWS
-from .fit import fit_sequence
+from .fit import fit_sequence, result_name
 from .meshes import Mesh, MeshArrays
-from .quality import measure_fits
+from .quality import TrackJudgement, judge_track, measure_fits
 from .session import MaskSource, Session
 from .targets import FramePrep, frame_targets, prepare_frame
 
-__all__ = ["FittedFrames", "SessionFits", "fit_frames"]
+__all__ = ["FittedFrames", "SessionFits", "fit_frames", "judge_fits"]
 
 
 @dataclass
@@ -114,6 +114,8 @@ def fit_frames(
             hints = None if last is None else dict(zip(VIEWS, last.tips, strict=True))
             preps.append(prepare_frame(s, {v: masks[v][s] for v in VIEWS}, rig, session.hand, session.digit, mesh,
                                        settings.tips, _images_of(images, s), hints))
+            if session.touches is not None:
+                preps[-1].touch_mm = session.touches.at(s)
     n = len(preps)
     per_call = (run_length or fs.tracking.restart_every) * lanes
     padded = preps + _padding(-n % per_call)
@@ -129,6 +131,24 @@ def fit_frames(
         got = FittedFrames(padded, R, tip, np.asarray(out.loss), np.asarray(out.steps), np.asarray(out.result),
                            np.asarray(out.usable), np.asarray(iou, np.float64), np.asarray(tip_uv, np.float64))
     return got[:n]
+
+
+def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJudgement, np.ndarray, np.ndarray]:
+    """Judge a fitted track (:func:`autolabel.quality.judge_track`) with ``settings.quality`` and ``.smooth``.
+
+    Returns
+    -------
+    (verdict, fitted, tip_error_px) : the judgement, ``(N,)`` the frames with a finite fit,
+        ``(N, V)`` the projected tips' distances from the detected 2D tips.
+    """
+    preps = track.preps
+    tips_2d = np.stack([p.tips for p in preps])
+    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
+    failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
+    tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
+    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
+                          session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]))
+    return verdict, fitted, tip_err
 
 
 class SessionFits:

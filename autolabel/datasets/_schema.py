@@ -74,8 +74,16 @@ SCHEMA = pa.schema([
     _field("session_path", pa.string()),
     _field("mask_rear", pa.string()),
     _field("mask_top", pa.string()),
+    _field("touch", _vec(3, unit="mm")),
+    _field("contact", _vec(3, unit="mm")),
+    _field("touch_error_mm", pa.float32(), "mm"),
+    _field("touch_height_mm", pa.float32(), "mm"),
 ])
 """The columns of every dataset file, in this order."""
+
+#: Columns a row may leave out, with their defaults: the touch columns came later, and rows
+#: built without them (by hand, by an older writer) still validate.
+OPTIONAL = {"touch": None, "contact": None, "touch_error_mm": math.nan, "touch_height_mm": math.nan}
 
 COLUMNS = tuple(SCHEMA.names)
 VECTOR_SIZES = {f.name: f.type.list_size for f in SCHEMA if pa.types.is_fixed_size_list(f.type)}
@@ -110,6 +118,10 @@ def make_row(
     session_path: str = "",
     mask_rear: str = "",
     mask_top: str = "",
+    touch=None,
+    contact=None,
+    touch_error_mm: float = math.nan,
+    touch_height_mm: float = math.nan,
 ) -> dict[str, Any]:
     """One validated dataset row; absent vectors and figures become NaN.
 
@@ -129,6 +141,12 @@ def make_row(
     session_path : absolute folder of the session (exports read
         ``views/{rear,top}/<frame>.png`` there).
     mask_rear, mask_top : refined mask PNG relative to the dataset root, or ``""``.
+    touch : ``(3,)`` mm: where the phone's touch log puts the finger on the screen at this
+        frame (:mod:`autolabel.touches`); NaN without a touch down.
+    contact : ``(3,)`` mm: the label's contact point, where the posed mesh meets the screen
+        plane (:func:`autolabel.touches.contact_point`); its ``z`` is the height above it.
+    touch_error_mm, touch_height_mm : at frames with a touch, the contact point's in-plane
+        distance from the touch and its height above the screen (:func:`autolabel.touches.touch_errors`).
 
     Returns
     -------
@@ -150,7 +168,8 @@ def make_row(
         iou_rear=iou_rear, iou_top=iou_top, loss=loss, steps=steps,
         tip_error_2d_rear=tip_error_2d_rear, tip_error_2d_top=tip_error_2d_top,
         accepted=accepted, reason=reason, result=result, session_path=session_path,
-        mask_rear=mask_rear, mask_top=mask_top,
+        mask_rear=mask_rear, mask_top=mask_top, touch=touch, contact=contact, touch_error_mm=touch_error_mm,
+        touch_height_mm=touch_height_mm,
     )
     return _normalise_row(row, "make_row")
 
@@ -169,6 +188,7 @@ def _vector(value, n: int, where: str) -> np.ndarray:
 
 def _normalise_row(row: Mapping[str, Any], where: str) -> dict[str, Any]:
     """Check one row against the contract and convert it to plain values."""
+    row = {**{c: v for c, v in OPTIONAL.items() if c not in row}, **row}
     missing = [c for c in COLUMNS if c not in row]
     if missing:
         raise DatasetError(f"{where}: missing column(s) {missing}; every row needs {list(COLUMNS)}")

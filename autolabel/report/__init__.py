@@ -8,6 +8,8 @@ labelled dataset (DESIGN.md's output contract) and writes into ``out_dir``::
     timeline_<session>.png  loss, IoU (rear, top), steps and tip x, y, z over the frame index
     histograms.png          the quality figures, the acceptance thresholds as vertical lines
     trajectory.png          3D tips in the phone frame, top (x–y) and side (y–z) projections
+    touches.png             where the sessions have touches: touch errors and heights at
+                            contact, histograms and over the frame index
 
 A contact-sheet cell shows, side by side, each view image of a row with four layers
 (:func:`draw_fit_overlay`):
@@ -60,11 +62,12 @@ from ._overlay import (
 from ._page import inspect_dataset
 from ._plots import draw_phone, fit_figure, plot_histograms, plot_timeline, plot_trajectory
 from ._rig_figure import frustum_corners, mirror_planes, rig_figure
+from ._touches import has_touches, plot_touches, touch_summary
 
 __all__ = [
     "MASK_RGB", "SILHOUETTE_RGB", "TIP_EST_RGB", "TIP_PROJ_RGB", "Fits", "ViewLayers", "contact_sheet", "crop_box",
     "dataset_mesh", "draw_fit_overlay", "draw_layers", "draw_phone", "fit_figure", "fitted_rows", "fitted_silhouette",
-    "frame_layers", "frame_overlays", "frustum_corners", "inspect_dataset", "load_fits", "mirror_planes",
-    "plot_histograms", "plot_timeline", "plot_trajectory", "rig_figure", "row_caption", "select_frames",
-    "worst_frames",
+    "frame_layers", "frame_overlays", "frustum_corners", "has_touches", "inspect_dataset", "load_fits",
+    "mirror_planes", "plot_histograms", "plot_timeline", "plot_touches", "plot_trajectory", "rig_figure",
+    "row_caption", "select_frames", "touch_summary", "worst_frames",
 ]

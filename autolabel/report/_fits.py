@@ -58,7 +58,8 @@ class Fits:
     meta : dict
         The dataset-wide metadata.
     meshes : dict
-        ``{digit: Mesh or None}``: the mesh each digit's poses refer to.
+        ``{digit: Mesh or None}``: the mesh each digit's poses refer to, at scale 1 (each
+        session's poses refer to it scaled by :meth:`finger_scale`).
     notes : list of str
         What could not be drawn, and why (shown on the page).
     """
@@ -70,6 +71,7 @@ class Fits:
     meshes: dict[str, Mesh | None]
     notes: list[str] = field(default_factory=list)
     _rigs: dict[str, Rig | None] = field(default_factory=dict, repr=False)
+    _scales: dict[str, float] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.arrays.get("frame", ()))
@@ -131,6 +133,21 @@ class Fits:
                 return load_rig(path)
         self.notes.append(f"session {session}: no rig in the metadata nor a rig.json; tips are not projected")
         return None
+
+    def finger_scale(self, session: str) -> float:
+        """Return the scale of the mesh that a session's poses refer to (:mod:`autolabel.scale`).
+
+        The session's ``finger_scale`` metadata, else the settings' fixed scale, else 1.
+        """
+        if session not in self._scales:
+            entry = None
+            try:
+                entry = metadata(self.path, session=session).get("finger_scale", {}).get(session)
+            except DatasetError:
+                pass
+            fixed = self.meta.get("settings", {}).get("finger_scale", {}).get("scale", 1.0)
+            self._scales[session] = float(entry["scale"]) if isinstance(entry, dict) else float(fixed)
+        return self._scales[session]
 
     def row(self, i: int) -> dict:
         """Row ``i`` as a dict of numpy values."""
@@ -307,6 +324,9 @@ def frame_layers(fits: Fits, i: int) -> dict[str, ViewLayers]:
     frame = str(a["frame"][i])
     rig = fits.rig(str(a["session"][i]))
     mesh = fits.meshes.get(str(a["digit"][i]))
+    factor = fits.finger_scale(str(a["session"][i]))
+    if mesh is not None and factor != 1.0:
+        mesh = mesh.scaled(factor)
     R, t, tip = a["rotation"][i], a["translation"][i], a["tip"][i]
     fitted = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
     out = {}
@@ -443,10 +463,11 @@ def worst_frames(arrays: Mapping[str, np.ndarray], k: int = 12) -> dict[str, lis
     Returns
     -------
     dict
-        ``{"highest loss": ..., "lowest IoU": ..., "rejected": ...}`` row numbers: the ``k``
-        fitted rows of highest loss, the ``k`` of lowest ``min(iou_rear, iou_top)``, and up
-        to ``k`` rejected rows (fitted ones first, by loss, then those never fitted). Empty
-        groups are left out.
+        ``{"highest loss": ..., "lowest IoU": ..., "rejected": ..., "largest touch error": ...}``
+        row numbers: the ``k`` fitted rows of highest loss, the ``k`` of lowest
+        ``min(iou_rear, iou_top)``, up to ``k`` rejected rows (fitted ones first, by loss,
+        then those never fitted), and the ``k`` fitted rows farthest from their frame's touch
+        (``touch_error_mm``). Empty groups are left out.
     """
     fitted = np.nonzero(fitted_rows(arrays))[0]
     out: dict[str, list[int]] = {}
@@ -462,4 +483,7 @@ def worst_frames(arrays: Mapping[str, np.ndarray], k: int = 12) -> dict[str, lis
         loss = np.nan_to_num(arrays["loss"][rej], nan=-np.inf)
         order = np.lexsort((-loss, ~fit))
         out["rejected"] = rej[order][:k].tolist()
+    touched = np.nonzero(fitted_rows(arrays) & np.isfinite(arrays.get("touch_error_mm", np.nan)))[0]
+    if len(touched) and k > 0:
+        out["largest touch error"] = touched[np.argsort(-arrays["touch_error_mm"][touched], kind="stable")[:k]].tolist()
     return out

@@ -15,6 +15,7 @@ from ..meshes import Mesh
 from ._fits import Fits, _fmt, fitted_rows, frame_overlays, load_fits, row_caption, select_frames, worst_frames
 from ._overlay import MASK_RGB, SILHOUETTE_RGB, TIP_PROJ_RGB, contact_sheet
 from ._plots import QUALITY_FIGURES, plot_histograms, plot_timeline, plot_trajectory
+from ._touches import has_touches, plot_touches, touch_summary
 
 __all__ = ["inspect_dataset"]
 
@@ -186,6 +187,9 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
     plots.append(("quality figures", "histograms.png"))
     plot_trajectory(a, fits.phone).savefig(out / "trajectory.png", dpi=_DPI)
     plots.append(("tip trajectory", "trajectory.png"))
+    if has_touches(a):
+        plot_touches(a, fits.quality).savefig(out / "touches.png", dpi=_DPI)
+        plots.append(("touches: labels against the phone's touch log", "touches.png"))
 
     q = fits.quality
     parts = [
@@ -196,6 +200,12 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
         _summary_table(a, fits.sessions),
         _legend(zoom),
     ]
+    scales = {s: fits.finger_scale(s) for s in fits.sessions}
+    if any(v != 1.0 for v in scales.values()):
+        parts.append("<p>Finger scale (the mesh's size the poses refer to): "
+                     + ", ".join(f"{html.escape(s)} {v:.3f}" for s, v in scales.items()) + ".</p>")
+    if has_touches(a):
+        parts.append(f"<p>{html.escape(touch_summary(a).line())}.</p>")
     parts += [f"<p class='note'>{html.escape(t)}</p>" for t in dict.fromkeys(fits.notes)]
     for name, file, rows in sheets:
         parts += [f"<h2>{html.escape(name)} ({len(rows)})</h2>",

@@ -33,7 +33,9 @@ Two kinds of session:
   With :class:`PhotorealSettings` (the optional extra ``photoreal``, Mitsuba 3) the views
   are path traced instead, with the same truth.
 
-Both return a :class:`SessionTruth`, also saved as ``truth.npz`` (:func:`load_truth`).
+Both return a :class:`SessionTruth`, also saved as ``truth.npz`` (:func:`load_truth`), and
+write the phone's touch log ``touches.csv``: the frames in which the distal pad rests on the
+screen (motion ``press``, thumb taps and drags; an index ``tap`` stops ~3 mm above it).
 
 The calibration section renders what a user captures to calibrate the rig: a ChArUco
 board in several poses and the screen's ArUco markers, seen through a view's camera

@@ -54,22 +54,23 @@ def _bend(angle: float) -> np.ndarray:
     return np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
 
 
-def finger_parts(mesh: Mesh, digit: str, flexion: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def finger_parts(mesh: Mesh, digit: str, flexion: float, scale: float = 1.0) -> list[tuple[np.ndarray, np.ndarray]]:
     """Pose the distal mesh and the two proximal segments, all in the distal mesh frame.
 
-    ``flexion`` (rad) bends each joint toward the pad. Returns ``[(vertices, faces), ...]``
-    with the distal phalanx first.
+    ``flexion`` (rad) bends each joint toward the pad; ``scale`` sizes the proximal segments
+    (:data:`FINGERS`), as a finger of another size has them. Returns ``[(vertices, faces),
+    ...]`` with the distal phalanx first.
     """
     parts = [(np.asarray(mesh.vertices, float), np.asarray(mesh.faces))]
-    segments, _ = _chain(digit, flexion)
+    segments, _ = _chain(digit, flexion, scale)
     for R, origin, length, radius in segments:
         vertices, faces = _segment_mesh(length, radius)
         parts.append((vertices @ R.T + origin, faces))
     return parts
 
 
-def _chain(digit: str, flexion: float):
-    """Lay out the proximal segments in the distal mesh frame.
+def _chain(digit: str, flexion: float, scale: float = 1.0):
+    """Lay out the proximal segments (:data:`FINGERS`, times ``scale``) in the distal mesh frame.
 
     Returns ``([(R, origin, length_mm, radius_mm), ...], (R, origin))``: each segment's
     frame (it runs from ``origin`` along ``R``'s −x), then the frame at the chain's end,
@@ -79,6 +80,7 @@ def _chain(digit: str, flexion: float):
     segments = []
     origin, R = np.zeros(3), np.eye(3)
     for length, radius in zip(shape.lengths_mm, shape.radii_mm, strict=True):
+        length, radius = length * scale, radius * scale
         R = R @ _bend(flexion)
         segments.append((R, origin, length, radius))
         origin = origin + R @ np.array([-length, 0.0, 0.0])
@@ -124,7 +126,7 @@ def _smooth(rng, n: int, scale: float, period_frames: float) -> np.ndarray:
 
 
 def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0) -> list[FingerState]:
-    """Fingertip states at 30 fps for tapping, hovering or dragging.
+    """Fingertip states at 30 fps for tapping, pressing (taps that reach the screen), hovering or dragging.
 
     Thumbs reach in from their hand's side (a left thumb points to +x and up the screen);
     index fingers come from below and point up the screen and down at it.
@@ -145,9 +147,12 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
     # Tip positions over the screen.
     cx = x0 + 12.0 * np.sin(2 * np.pi * k / rng.uniform(70, 110) + rng.uniform(0, 6))
     cy = PHONE.screen_centre_mm[1] + 24.0 * np.sin(2 * np.pi * k / rng.uniform(90, 140) + rng.uniform(0, 6))
-    if motion == "tap":
+    if motion in ("tap", "press"):
         phase = (k % 24) / 24.0
-        z = 4.0 + 16.0 * np.clip(np.abs(np.cos(np.pi * phase)) * 1.3 - 0.3, 0.0, None)
+        lift = np.clip(np.abs(np.cos(np.pi * phase)) * 1.3 - 0.3, 0.0, None)
+        # A tap's tip comes down to 4 mm, where an index pad stays ~3 mm above the screen; a
+        # press aims 3 mm below it, so the pad comes to rest on the screen (pose_from_state).
+        z = 4.0 + 16.0 * lift if motion == "tap" else -3.0 + 23.0 * lift
         # One target per tap; the finger moves on to the next while it is lifted.
         hold = k // 24 + np.clip((phase - 0.7) / 0.3, 0.0, 1.0)
         hold = np.floor(hold) + 0.5 - 0.5 * np.cos(np.pi * (hold - np.floor(hold)))
@@ -158,7 +163,7 @@ def trajectory(hand: str, digit: str, motion: str, n_frames: int, seed: int = 0)
     elif motion == "drag":
         z = np.full(n_frames, 4.0)
     else:
-        raise ValueError(f"motion must be tap, hover or drag, got {motion!r}")
+        raise ValueError(f"motion must be tap, press, hover or drag, got {motion!r}")
     yaw = yaw0 + _smooth(rng, n_frames, np.radians(8), 60)
     pitch = pitch0 + _smooth(rng, n_frames, np.radians(8), 50)
     roll = roll0 + _smooth(rng, n_frames, np.radians(10), 70)

@@ -52,7 +52,7 @@ def _curled(start, R, lengths, radius, curl) -> list[tuple[np.ndarray, np.ndarra
 
 
 def hand_parts(
-    hand: str, digit: str, flexion: float, R, t, palm: bool, others: int, curl_deg: float,
+    hand: str, digit: str, flexion: float, R, t, palm: bool, others: int, curl_deg: float, finger_scale: float = 1.0,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Build the palm and other fingers in the phone frame, for a finger posed by ``(R, t)``.
 
@@ -64,6 +64,8 @@ def hand_parts(
     palm : include the palm.
     others : how many other fingers (0–3).
     curl_deg : the index hand's other fingers' flexion at each joint (degrees).
+    finger_scale : the labelled finger's size (:func:`~autolabel.synth.finger_parts`): an
+        index hand's palm and other fingers sit at its knuckle.
 
     Returns
     -------
@@ -73,7 +75,7 @@ def hand_parts(
     side = 1.0 if hand == "right" else -1.0
     parts = []
     if digit == "index":
-        _, (Rk, knuckle) = _chain(digit, flexion)
+        _, (Rk, knuckle) = _chain(digit, flexion, finger_scale)
         if palm:
             parts.append(_ellipsoid(knuckle + Rk @ (_PALM_CENTRE * [1, 1, side]), _PALM_AXES, Rk))
         for offset, lengths, radius in _OTHER_FINGERS[:others]:

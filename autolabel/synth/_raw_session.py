@@ -33,6 +33,7 @@ from ._raw import RawLayout, compose_raw_frame, encode_frame, raw_layout, sensor
 from ._rig import paper_rig
 from ._scene import SCENES, RawScene
 from ._session import SessionTruth
+from ._touches import touch_truth, write_touches
 
 __all__ = ["make_raw_session"]
 
@@ -44,11 +45,12 @@ _BLUR_SAMPLES = 5
 _FINGER, _OTHER = 0, 1
 
 
-def _hand(mesh: Mesh, hand: str, digit: str, state: FingerState, scene: RawScene):
-    """Pose the finger's parts and the rest of the hand, in the phone frame."""
+def _hand(mesh: Mesh, hand: str, digit: str, state: FingerState, scene: RawScene, scale: float):
+    """Pose the finger's parts (the proximal segments sized by ``scale``) and the rest of the hand (phone frame)."""
     R, t = pose_from_state(mesh, state)
-    finger = [(v @ R.T + t, f) for v, f in finger_parts(mesh, digit, state.flexion)]
-    rest = hand_parts(hand, digit, state.flexion, R, t, scene.hand_blob, scene.other_fingers, scene.other_curl_deg)
+    finger = [(v @ R.T + t, f) for v, f in finger_parts(mesh, digit, state.flexion, scale)]
+    rest = hand_parts(hand, digit, state.flexion, R, t, scene.hand_blob, scene.other_fingers, scene.other_curl_deg,
+                      scale)
     return R, t, finger, rest
 
 
@@ -105,6 +107,7 @@ def make_raw_session(
     layout: RawLayout | None = None,
     rendered: bool = False,
     photoreal: PhotorealSettings | None = None,
+    finger_scale: float = 1.0,
 ) -> SessionTruth:
     """Write a raw synthetic session, as users have them, and return its ground truth.
 
@@ -116,7 +119,8 @@ def make_raw_session(
     no ``masks/``: the front end must find the finger.
 
     Also written: ``session.json`` (hand, digit, fps, and ``no_finger_frames`` when
-    ``scene.list_no_finger``) and ``truth.npz``, which holds what :func:`make_session`'s does
+    ``scene.list_no_finger``), ``touches.csv`` (as :func:`make_session` writes it) and
+    ``truth.npz``, which holds what :func:`make_session`'s does
     plus ``full_mask``, ``distractor_mask``, ``no_finger`` (see :class:`SessionTruth`) and
     ``scene`` (the :class:`RawScene` as JSON). The same arguments give the same bytes.
 
@@ -135,6 +139,8 @@ def make_raw_session(
         preprocessing and for benchmarks).
     photoreal : path trace the views with Mitsuba 3 (:mod:`autolabel.synth._photoreal`,
         the optional extra ``photoreal``) instead of painting them; the truth is the same.
+    finger_scale : the user's finger size relative to the built-in one: the distal mesh
+        (``mesh`` or the built-in) and the proximal segments are scaled by it.
 
     Returns
     -------
@@ -157,6 +163,7 @@ def make_raw_session(
     """
     out = Path(out_dir)
     mesh = mesh if mesh is not None else builtin(digit)
+    mesh = mesh.scaled(finger_scale)
     layout = layout or raw_layout(view_size)
     base = paper_rig(view_size)
     rig = Rig(base.cameras, {v: layout.rois[v] for v in VIEWS}, base.phone)
@@ -184,9 +191,9 @@ def make_raw_session(
         if state is None:
             over_time, finger, rest = [[]], [], []
         else:
-            R, t, finger, rest = _hand(mesh, hand, digit, state, scene)
+            R, t, finger, rest = _hand(mesh, hand, digit, state, scene, finger_scale)
             rot[i], trans[i], tip[i] = R, t, R @ mesh.tip + t
-            posed = (_hand(mesh, hand, digit, s, scene) for s in _exposure(states, i, scene.motion_blur))
+            posed = (_hand(mesh, hand, digit, s, scene, finger_scale) for s in _exposure(states, i, scene.motion_blur))
             over_time = [parts + others for _, _, parts, others in posed]
         views = {}
         for v in VIEWS:
@@ -209,9 +216,12 @@ def make_raw_session(
             for v in VIEWS:
                 write_png(out / "rendered" / v / f"{stem}.png", np.clip(np.round(views[v]), 0, 255).astype(np.uint8))
     no_finger = np.asarray(~full.any(axis=(1, 2, 3)))
+    contact, touching = touch_truth(mesh, rot, trans, present)
+    write_touches(out / "touches.csv", contact, touching, rig.phone, FPS)
     np.savez_compressed(
         out / "truth.npz", stems=np.array(stems), rotation=rot, translation=trans, tip=tip, tip_2d=tip_2d,
         present=present, distal_mask=distal, hand=hand, digit=digit, full_mask=full, distractor_mask=other,
-        no_finger=no_finger, scene=json.dumps(to_dict(scene)),
+        no_finger=no_finger, scene=json.dumps(to_dict(scene)), contact=contact, touching=touching,
     )
-    return SessionTruth(out, stems, hand, digit, rot, trans, tip, tip_2d, present, distal, full, other, no_finger)
+    return SessionTruth(out, stems, hand, digit, rot, trans, tip, tip_2d, present, distal, full, other, no_finger,
+                        contact, touching)

@@ -17,6 +17,7 @@ from ._draw import background, draw_mask, draw_rgb, project_cv
 from ._finger import FPS, finger_parts, pose_from_state, trajectory
 from ._mask_noise import MaskNoise, corrupt_mask, gross_failure
 from ._rig import paper_rig
+from ._touches import touch_truth, write_touches
 
 __all__ = ["SessionTruth", "load_truth", "make_session", "truth_prep"]
 
@@ -41,6 +42,12 @@ class SessionTruth:
     no_finger : ``(N,)`` bool, or None
         Frames in which no pixel of the labelled finger shows in either view: the frames
         without a hand, and any in which the finger has left both views.
+    contact : ``(N, 3)`` mm, or None
+        The distal phalanx's contact point with the screen plane
+        (:func:`autolabel.touches.contact_point` of the true pose), NaN without a finger.
+    touching : ``(N,)`` bool, or None
+        Frames in which the pad rests on the screen: those of ``touches.csv``. None for
+        truth files written before touches were.
     """
 
     path: Path
@@ -56,6 +63,8 @@ class SessionTruth:
     full_mask: np.ndarray | None = field(default=None, repr=False)
     distractor_mask: np.ndarray | None = field(default=None, repr=False)
     no_finger: np.ndarray | None = None
+    contact: np.ndarray | None = None
+    touching: np.ndarray | None = None
 
 
 def truth_prep(truth: SessionTruth, i: int, rig: Rig, mesh: Mesh, on_vertex: bool = False):
@@ -96,16 +105,22 @@ def make_session(
     no_finger_frames: int = 0,
     mesh: Mesh | None = None,
     view_size: int = 256,
+    finger_scale: float = 1.0,
 ) -> SessionTruth:
     """Write a synthetic session folder (DESIGN.md's input contract) and return its truth.
 
     Writes ``rig.json``, ``session.json``, ``masks/{rear,top}/NNNNNN.png`` (the whole visible
     finger, optionally corrupted by ``noise``), ``views/{rear,top}/NNNNNN.png`` when ``rgb``,
-    and ``truth.npz``. The first ``no_finger_frames`` frames show no finger.
+    ``touches.csv`` (the frames in which the pad rests on the screen: :func:`write_touches`;
+    only a header where it never does) and ``truth.npz``. The first ``no_finger_frames``
+    frames show no finger. ``finger_scale`` is the user's finger size relative to the
+    built-in one: the distal mesh (``mesh`` or the built-in) and the proximal segments are
+    scaled by it (a ``mesh`` of another size alone keeps the built-in segments).
     """
     out = Path(out_dir)
     rig = paper_rig(view_size)
     mesh = mesh if mesh is not None else builtin(digit)
+    mesh = mesh.scaled(finger_scale)
     rng = np.random.default_rng(seed + 1000)
     states = trajectory(hand, digit, motion, n_frames, seed)
     views = VIEWS
@@ -133,7 +148,7 @@ def make_session(
         else:
             st = states[i - no_finger_frames]
             R, t = pose_from_state(mesh, st)
-            parts = finger_parts(mesh, digit, st.flexion)
+            parts = finger_parts(mesh, digit, st.flexion, finger_scale)
             rot[i], trans[i], tip[i], present[i] = R, t, R @ mesh.tip + t, True
         for j, v in enumerate(views):
             cam = rig[v]
@@ -148,18 +163,22 @@ def make_session(
             if rgb:
                 view = draw_rgb(cam, parts, R, t, bgs[v], rng) if parts else bgs[v]
                 write_png(out / "views" / v / f"{stem}.png", view)
+    contact, touching = touch_truth(mesh, rot, trans, present)
+    write_touches(out / "touches.csv", contact, touching, rig.phone, FPS)
     np.savez_compressed(
         out / "truth.npz", stems=np.array(stems), rotation=rot, translation=trans, tip=tip,
-        tip_2d=tip_2d, present=present, distal_mask=distal, hand=hand, digit=digit,
+        tip_2d=tip_2d, present=present, distal_mask=distal, hand=hand, digit=digit, contact=contact,
+        touching=touching,
     )
-    return SessionTruth(out, stems, hand, digit, rot, trans, tip, tip_2d, present, distal)
+    return SessionTruth(out, stems, hand, digit, rot, trans, tip, tip_2d, present, distal, contact=contact,
+                        touching=touching)
 
 
 def load_truth(session_dir: str | os.PathLike) -> SessionTruth:
     """Read ``truth.npz`` written by :func:`make_session` or :func:`~autolabel.synth.make_raw_session`."""
     p = Path(session_dir)
     z = np.load(p / "truth.npz", allow_pickle=False)
-    raw = {k: z[k] for k in ("full_mask", "distractor_mask", "no_finger") if k in z.files}
+    raw = {k: z[k] for k in ("full_mask", "distractor_mask", "no_finger", "contact", "touching") if k in z.files}
     return SessionTruth(
         p, tuple(str(s) for s in z["stems"]), str(z["hand"]), str(z["digit"]), z["rotation"],
         z["translation"], z["tip"], z["tip_2d"], z["present"], z["distal_mask"], **raw,
