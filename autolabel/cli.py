@@ -37,7 +37,20 @@ def _label_settings(args):
     if args.lanes < 1:
         raise SettingsError(f"--lanes must be at least 1, got {args.lanes}")
     fit = dataclasses.replace(defaults.fit, solver=SolverSettings(method=args.solver))
-    return dataclasses.replace(defaults, fit=fit, chunk=chunk), RunSettings(lanes=args.lanes)
+    if args.touch_weight is not None:
+        fit = dataclasses.replace(fit, loss=dataclasses.replace(fit.loss, touch_per_mm2=args.touch_weight))
+    quality = dataclasses.replace(defaults.quality, max_touch_error_mm=args.max_touch_error)
+    scale = defaults.finger_scale
+    if args.finger_scale == "estimate":
+        scale = dataclasses.replace(scale, estimate=True)
+    elif args.finger_scale is not None:
+        try:
+            value = float(args.finger_scale)
+        except ValueError:
+            raise SettingsError(f"--finger-scale takes a number or 'estimate', got {args.finger_scale!r}") from None
+        scale = dataclasses.replace(scale, scale=value)
+    settings = dataclasses.replace(defaults, fit=fit, quality=quality, finger_scale=scale, chunk=chunk)
+    return settings, RunSettings(lanes=args.lanes)
 
 
 def cmd_label(args) -> int:
@@ -61,6 +74,9 @@ def cmd_label(args) -> int:
     )
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
           f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s")
+    for line in (rep.touches.line() if rep.touches else "", rep.scale_summary()):
+        if line:
+            print(line)
     return 0
 
 
@@ -147,7 +163,8 @@ def cmd_synth(args) -> int:
 
     noise = synth.MaskNoise() if args.noise else None
     tr = synth.make_session(args.out, args.hand, args.digit, args.motion, args.frames, noise=noise,
-                            seed=args.seed, rgb=not args.no_rgb, no_finger_frames=args.no_finger_frames)
+                            seed=args.seed, rgb=not args.no_rgb, no_finger_frames=args.no_finger_frames,
+                            finger_scale=args.finger_scale)
     print(f"{tr.path}: {len(tr.stems)} frames ({args.hand} {args.digit}, {args.motion}); ground truth in truth.npz")
     return 0
 
@@ -267,6 +284,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the session's id in the dataset, once per session in order (default: the folder name and "
                         "a hash of rig.json, session.json and the frames)")
     s.add_argument("--root", help="store session paths relative to this folder (default: the dataset folder)")
+    s.add_argument("--finger-scale", metavar="S|estimate",
+                   help="the finger's size relative to the mesh: a number fixes it, 'estimate' fits it per session "
+                        "(default: the mesh as it is)")
+    s.add_argument("--touch-weight", type=float, metavar="W",
+                   help="weight (per mm²) of the term that pulls the label's contact point onto the touch at "
+                        "frames with a touch down (touches.csv; default 0: off)")
+    s.add_argument("--max-touch-error", type=float, metavar="MM",
+                   help="reject a label whose contact point is farther than this from its frame's touch "
+                        "(default: not checked)")
     s.set_defaults(func=cmd_label)
 
     s = sub.add_parser("segment", help="train a finger segmenter on masks, or write a session's masks with one",
@@ -326,8 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out")
     s.add_argument("--hand", default="right", choices=("left", "right"))
     s.add_argument("--digit", default="index", choices=("thumb", "index"))
-    s.add_argument("--motion", default="tap", choices=("tap", "hover", "drag"))
+    s.add_argument("--motion", default="tap", choices=("tap", "hover", "drag", "press"),
+                   help="press: the pad rests on the screen at the bottom of each tap (touches.csv)")
     s.add_argument("--frames", type=int, default=48)
+    s.add_argument("--finger-scale", type=float, default=1.0, help="the finger's size relative to the built-in mesh")
     s.add_argument("--noise", action="store_true", help="corrupt the masks like a segmenter would")
     s.add_argument("--no-finger-frames", type=int, default=2)
     s.add_argument("--no-rgb", action="store_true", help="masks only")

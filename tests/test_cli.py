@@ -310,7 +310,8 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
 
     def fake_label_sessions(sessions, out, settings, **kw):
         seen.update(kw, sessions=sessions)
-        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0)
+        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0, touches=None,
+                                     scale_summary=lambda: "")
 
     monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
     monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
@@ -321,6 +322,36 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
     assert seg(np.zeros((1, 256, 256, 3), np.uint8), "top").shape == (1, 256, 256)
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]) == 0
     assert seen["segmenter"] is None
+
+
+def test_label_passes_the_touch_and_finger_scale_settings(session, tmp_path, monkeypatch, capsys):
+    import types
+
+    from autolabel import cli, label
+    from autolabel.touches import TouchSummary
+
+    seen = {}
+
+    def fake_label_sessions(sessions, out, settings, **kw):
+        seen["settings"] = settings
+        return types.SimpleNamespace(out=out, frames=3, accepted=2, skipped_chunks=0, seconds=0.0,
+                                     touches=TouchSummary(3, 2, 1.5, 2.5, 0.1, 0.3), scale_summary=lambda: "scale line")
+
+    monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
+    monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
+    base = ["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]
+    assert cli.main(base + ["--finger-scale", "estimate", "--touch-weight", "0.5", "--max-touch-error", "4"]) == 0
+    s = seen["settings"]
+    assert s.finger_scale.estimate and s.fit.loss.touch_per_mm2 == 0.5 and s.quality.max_touch_error_mm == 4.0
+    out = capsys.readouterr().out
+    assert "touch error median 1.50 mm" in out and "scale line" in out
+    assert cli.main(base + ["--finger-scale", "1.1"]) == 0
+    s = seen["settings"]
+    assert not s.finger_scale.estimate and s.finger_scale.scale == 1.1 and s.fit.loss.touch_per_mm2 == 0.0
+    assert cli.main(base + ["--finger-scale", "big"]) == 1
+    assert "--finger-scale" in capsys.readouterr().err
+    assert cli.main(base + ["--finger-scale", "5"]) == 1  # outside FingerScaleSettings.bounds
+    assert "finger scale 5.0" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- help

@@ -65,13 +65,13 @@ def big_finger(tmp_path_factory):
 @pytest.mark.slow
 def test_the_estimate_recovers_the_fingers_scale(big_finger):
     truth, out, _, report = big_finger
-    entry = report.finger_scales["big"]
+    (sid, entry), = report.finger_scales.items()  # keyed by session id
     assert entry["estimated"] and entry["frames"] >= 6
     assert entry["scale"] == pytest.approx(TRUE_SCALE, rel=0.04)
     # The scan's best scale is the one next to the truth.
     scales, losses = np.array(entry["profile"]).T
     assert scales[np.argmin(losses)] == pytest.approx(TRUE_SCALE)
-    assert metadata(out, session="big")["finger_scale"]["big"] == entry
+    assert metadata(out, session=sid)["finger_scale"][sid] == entry
     assert report.stage_seconds["scale"] > 0
     d = load(out)
     err = np.linalg.norm(d["tip"] - truth.tip, axis=1)[d["accepted"]]
@@ -84,14 +84,11 @@ def test_a_resumed_session_keeps_the_scale_of_its_written_chunks(big_finger, tmp
     truth, out, settings, report = big_finger
     copy = tmp_path / "resumed.parquet"
     shutil.copytree(out, copy)
-    manifest = json.loads((copy / "_manifest.json").read_text())
-    last = manifest["chunks"].pop()
-    manifest["complete"] = False
-    (copy / last["file"]).unlink()
-    (copy / "_manifest.json").write_text(json.dumps(manifest))
+    parts = sorted(copy.glob("part-*.parquet"))
+    parts[-1].unlink()  # the last chunk lost: resume recomputes it
     resumed = label_sessions([truth.path], copy, settings, resume=True, progress=False)
-    assert resumed.skipped_chunks == len(manifest["chunks"]) and "scale" not in resumed.stage_seconds
-    assert resumed.finger_scales["big"] == report.finger_scales["big"]
+    assert resumed.skipped_chunks == len(parts) - 1 and "scale" not in resumed.stage_seconds
+    assert resumed.finger_scales == report.finger_scales
     a, b = load(out), load(copy)
     for column in ("tip", "rotation", "accepted", "touch_error_mm"):
         np.testing.assert_array_equal(a[column], b[column], err_msg=column)
@@ -103,7 +100,7 @@ def test_a_fixed_scale_labels_with_the_scaled_mesh(big_finger, tmp_path):
     out = tmp_path / "fixed.parquet"
     settings = dataclasses.replace(LabelSettings(chunk=8), finger_scale=FingerScaleSettings(scale=TRUE_SCALE))
     report = label_sessions([truth.path], out, settings, progress=False)
-    assert report.finger_scales["big"] == {"scale": TRUE_SCALE, "estimated": False}
+    assert list(report.finger_scales.values()) == [{"scale": TRUE_SCALE, "estimated": False}]
     assert "scale" not in report.stage_seconds
     d = load(out)
     # The rows' poses are the scaled mesh's: its tip vertex, posed, is the label's tip.

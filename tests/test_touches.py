@@ -341,7 +341,7 @@ def test_a_label_off_its_touch_is_rejected_with_the_reason(press):
 def test_with_the_touch_term_off_the_labels_are_those_of_a_session_without_touches(press):
     _, _, out = press
     with_log, bare = out["off"][0], out["bare"][0]
-    touch_columns = {"touch", "touch_error_mm", "touch_height_mm", "session", "session_path"}
+    touch_columns = {"touch", "touch_error_mm", "touch_height_mm", "session", "session_id", "session_path"}
     for column in set(with_log) - touch_columns:
         if with_log[column].dtype.kind == "f":
             np.testing.assert_array_equal(with_log[column], bare[column], err_msg=column)  # NaN == NaN here

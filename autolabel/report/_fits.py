@@ -142,7 +142,9 @@ class Fits:
         if session not in self._scales:
             entry = None
             try:
-                entry = metadata(self.path, session=session).get("finger_scale", {}).get(session)
+                # Keyed by session id: the part's own session is its only entry.
+                scales = metadata(self.path, session=session).get("finger_scale", {})
+                entry = scales.get(session, next(iter(scales.values())) if len(scales) == 1 else None)
             except DatasetError:
                 pass
             fixed = self.meta.get("settings", {}).get("finger_scale", {}).get("scale", 1.0)
