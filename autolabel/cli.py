@@ -40,6 +40,18 @@ def _label_settings(args):
         label["chunk"] = args.chunk
     if args.solver is not None:
         label["fit"] = {"solver": {"method": args.solver}}
+    if args.touch_weight is not None:
+        label.setdefault("fit", {})["loss"] = {"touch_per_mm2": args.touch_weight}
+    if args.max_touch_error is not None:
+        label["quality"] = {"max_touch_error_mm": args.max_touch_error}
+    if args.finger_scale == "estimate":
+        label["finger_scale"] = {"estimate": True}
+    elif args.finger_scale is not None:
+        try:
+            value = float(args.finger_scale)
+        except ValueError:
+            raise SettingsError(f"--finger-scale takes a number or 'estimate', got {args.finger_scale!r}") from None
+        label["finger_scale"] = {"scale": value, "estimate": False}
     given = {"lanes": args.lanes, "jobs": args.jobs, "device": args.device}
     run: dict = {k: v for k, v in given.items() if v is not None}
     if args.ray is not None:
@@ -73,10 +85,14 @@ def cmd_label(args) -> int:
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
         resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
+        session_ids=args.session_id, session_root=args.root,
     )
     workers = f" on {rep.workers} workers" if rep.workers > 1 else ""
     print(f"{rep.out}: {rep.frames} frames labelled ({rep.accepted} accepted), "
           f"{rep.skipped_chunks} chunks done before, {rep.seconds:.1f} s{workers}")
+    for line in (rep.touches.line() if rep.touches else "", rep.scale_summary()):
+        if line:
+            print(line)
     if rep.failures:
         print(f"autolabel label: {len(rep.failures)} of {len(args.sessions)} sessions failed "
               f"({', '.join(rep.failures)}); the others are labelled:", file=sys.stderr)
@@ -86,17 +102,30 @@ def cmd_label(args) -> int:
     return 0
 
 
-def cmd_segment_train(args) -> int:
-    """Run ``autolabel segment train``: train a segmenter on sessions' masks and write its model file."""
-    import dataclasses
-
+def _model_out(args) -> Path:
+    """``--out`` of a command that writes a model file; an existing one only with ``--force``."""
     from .errors import SettingsError
-    from .segment import TrainSettings, load_samples, save_segmenter, train_segmenter
 
     out = Path(args.out)
     if out.exists() and not args.force:
         raise SettingsError(f"{out}: exists already (use --force to overwrite it)")
-    settings = TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+    return out
+
+
+def _train_settings(args):
+    """Return the segmenter's training settings, with ``--steps`` where given."""
+    import dataclasses
+
+    from .segment import TrainSettings
+
+    return TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+
+
+def cmd_segment_train(args) -> int:
+    """Run ``autolabel segment train``: train a segmenter on sessions' masks and write its model file."""
+    from .segment import load_samples, save_segmenter, train_segmenter
+
+    out, settings = _model_out(args), _train_settings(args)
     samples = load_samples(args.sessions, max_masks=args.max_masks)
     model, rep = train_segmenter(samples, settings, seed=args.seed, progress=not args.quiet)
     save_segmenter(model, out)
@@ -123,6 +152,24 @@ def cmd_segment_apply(args) -> int:
     return 0
 
 
+def cmd_segment_self_train(args) -> int:
+    """Run ``autolabel segment self-train``: train a segmenter on the sessions' own good labels."""
+    from .segment import load_segmenter, save_segmenter
+    from .selftrain import SelfTrainSettings, self_train
+
+    out = _model_out(args)
+    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args))
+    start = load_segmenter(args.segmenter) if args.segmenter else None
+    work = Path(args.work) if args.work else out.with_name(out.stem + "-rounds")
+    model, rounds = self_train(args.sessions, work, start, settings, seed=args.seed, progress=not args.quiet)
+    save_segmenter(model, out)
+    for k, r in enumerate(rounds):
+        print(f"round {k}: {r.accepted} of {r.frames} frames accepted, {r.samples} pseudo-masks, "
+              f"held-out IoU {r.holdout_iou:.3f}, {r.seconds:.0f} s ({r.dataset})")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """Run ``autolabel demo``: label the built-in synthetic session and print its accuracy."""
     from .demo import run_demo
@@ -138,7 +185,8 @@ def cmd_synth(args) -> int:
 
     noise = synth.MaskNoise() if args.noise else None
     tr = synth.make_session(args.out, args.hand, args.digit, args.motion, args.frames, noise=noise,
-                            seed=args.seed, rgb=not args.no_rgb, no_finger_frames=args.no_finger_frames)
+                            seed=args.seed, rgb=not args.no_rgb, no_finger_frames=args.no_finger_frames,
+                            finger_scale=args.finger_scale)
     print(f"{tr.path}: {len(tr.stems)} frames ({args.hand} {args.digit}, {args.motion}); ground truth in truth.npz")
     return 0
 
@@ -182,25 +230,54 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    """Run ``autolabel export``: write a dataset as one npz or parquet file."""
+    """Run ``autolabel export``: write datasets as one npz, or as parquet (one file or shards)."""
     from .datasets import export_npz, export_parquet
+    from .errors import SettingsError
 
+    first = Path(args.dataset[0])
+    if args.out is None and len(args.dataset) > 1:
+        raise SettingsError("--out is needed to export several datasets as one")
     if args.format == "npz":
-        out = export_npz(args.dataset, args.out or str(Path(args.dataset).with_suffix(".npz")))
+        if args.max_rows_per_file is not None:
+            raise SettingsError("--max-rows-per-file shards parquet exports; an npz export is one file")
+        out = export_npz(args.dataset, args.out or str(first.with_suffix(".npz")), image_size=args.image_size,
+                         accepted_only=args.accepted_only, root=args.root)
     else:
-        default = Path(args.dataset).with_name(Path(args.dataset).stem + "-export.parquet")
-        out = export_parquet(args.dataset, args.out or str(default), images=args.images)
+        suffix = "-export" if args.max_rows_per_file is not None else "-export.parquet"
+        out = export_parquet(args.dataset, args.out or str(first.with_name(first.stem + suffix)), images=args.images,
+                             accepted_only=args.accepted_only, image_size=args.image_size,
+                             max_rows_per_file=args.max_rows_per_file, root=args.root)
     print(f"wrote {out}")
     return 0
 
 
 def cmd_inspect(args) -> int:
     """Run ``autolabel inspect``: write contact sheets, plots and an HTML page of a dataset's fits."""
+    from .errors import SettingsError
     from .report import inspect_dataset
 
+    mesh = None
+    if args.mesh:
+        from .meshes import load_mesh
+
+        if args.tip_vertex is None:
+            raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
+        mesh = load_mesh(args.mesh, args.tip_vertex)
     frames = args.frames.split(",") if args.frames else None
-    index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst)
+    index = inspect_dataset(args.dataset, args.out, frames=frames, worst=args.worst, mesh=mesh)
     print(f"wrote {index}")
+    return 0
+
+
+def cmd_merge(args) -> int:
+    """Run ``autolabel merge``: merge datasets into a new one."""
+    from .datasets import merge_datasets
+
+    rep = merge_datasets(args.datasets, args.out, session_root=args.root, resume=args.resume)
+    print(f"wrote {rep.out}: {rep.sessions} sessions, {rep.rows} rows written ({rep.duplicate_chunks} chunks found "
+          f"twice, written once; {rep.skipped_chunks} written before)")
+    if rep.incomplete:
+        print(f"  not finished in their sources (readers warn): {', '.join(rep.incomplete)}", file=sys.stderr)
     return 0
 
 
@@ -218,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("label", help="label sessions into a dataset",
                        description="Reads SESSION/rig.json, session.json, frames/ or views/{rear,top}/, optional "
                                    "masks/{rear,top}/; writes DATASET.parquet/ (one part file per finished chunk, "
-                                   "refined masks under _masks/). Crash-safe; --resume continues.")
+                                   "refined masks under __masks/). Crash-safe; --resume continues.")
     s.add_argument("sessions", nargs="*", help="session folders")
     s.add_argument("--out", help="dataset directory to write (DATASET.parquet)")
     s.add_argument("--mesh", help="phalanx mesh file (PLY/OBJ/STL/GLB) instead of the built-in one")
@@ -251,6 +328,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--segmenter", metavar="MODEL",
                    help="segmenter model file (autolabel segment train) for the sessions without masks/; "
                         "a session with masks/ or masks.npz keeps its own masks")
+    s.add_argument("--session-id", action="append", metavar="ID",
+                   help="the session's id in the dataset, once per session in order (default: the folder name and "
+                        "a hash of rig.json, session.json and the frames)")
+    s.add_argument("--root", help="store session paths relative to this folder (default: the dataset folder)")
+    s.add_argument("--finger-scale", metavar="S|estimate",
+                   help="the finger's size relative to the mesh: a number fixes it, 'estimate' fits it per session "
+                        "(default: the mesh as it is)")
+    s.add_argument("--touch-weight", type=float, metavar="W",
+                   help="weight (per mm²) of the term that pulls the label's contact point onto the touch at "
+                        "frames with a touch down (touches.csv; default 0: off)")
+    s.add_argument("--max-touch-error", type=float, metavar="MM",
+                   help="reject a label whose contact point is farther than this from its frame's touch "
+                        "(default: not checked)")
     s.set_defaults(func=cmd_label, parser=s)
 
     s = sub.add_parser("segment", help="train a finger segmenter on masks, or write a session's masks with one",
@@ -277,6 +367,22 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("session", help="session folder")
     t.add_argument("--force", action="store_true", help="overwrite existing masks")
     t.set_defaults(func=cmd_segment_apply)
+    t = seg.add_parser("self-train", help="train a segmenter on the sessions' own good labels (no masks needed)",
+                       description="Each round labels the sessions (with the built-in segmenter, or --segmenter, "
+                                   "then the last round's model), renders the fitted meshes of the accepted frames "
+                                   "whose silhouettes agree with the masks (IoU >= --min-iou in both views) as "
+                                   "pseudo-masks, and trains a segmenter on them. Writes MODEL and each round's "
+                                   "dataset (WORK/round<k>.parquet).")
+    t.add_argument("sessions", nargs="+", help="session folders")
+    t.add_argument("--out", required=True, help="model file to write (MODEL.npz)")
+    t.add_argument("--segmenter", metavar="MODEL", help="the first round's segmenter (default: the built-in one)")
+    t.add_argument("--rounds", type=int, default=1, help="label-and-train rounds")
+    t.add_argument("--min-iou", type=float, default=0.75, help="silhouette agreement a pseudo-mask needs")
+    t.add_argument("--steps", type=int, help="optimiser steps per round (default: TrainSettings.steps)")
+    t.add_argument("--work", help="folder for the rounds' datasets (default: next to --out)")
+    t.add_argument("--seed", type=int, default=0, help="training seed (round k uses seed + k)")
+    t.add_argument("--force", action="store_true", help="overwrite --out")
+    t.set_defaults(func=cmd_segment_self_train)
 
     s = sub.add_parser("demo", help="label the built-in synthetic session and report its accuracy",
                        description="Writes OUT/session (synthetic capture), OUT/demo.parquet (dataset), "
@@ -291,8 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out")
     s.add_argument("--hand", default="right", choices=("left", "right"))
     s.add_argument("--digit", default="index", choices=("thumb", "index"))
-    s.add_argument("--motion", default="tap", choices=("tap", "hover", "drag"))
+    s.add_argument("--motion", default="tap", choices=("tap", "hover", "drag", "press"),
+                   help="press: the pad rests on the screen at the bottom of each tap (touches.csv)")
     s.add_argument("--frames", type=int, default=48)
+    s.add_argument("--finger-scale", type=float, default=1.0, help="the finger's size relative to the built-in mesh")
     s.add_argument("--noise", action="store_true", help="corrupt the masks like a segmenter would")
     s.add_argument("--no-finger-frames", type=int, default=2)
     s.add_argument("--no-rgb", action="store_true", help="masks only")
@@ -314,13 +422,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--patterns", action="store_true", help="write the calibration patterns into FOLDER instead")
     s.set_defaults(func=cmd_calibrate)
 
-    s = sub.add_parser("export", help="export a dataset to one npz or parquet file",
-                       description="Reads DATASET.parquet/ and the sessions' views; writes one .npz "
-                                   "(images, masks, poses, class) or one .parquet (images embedded as PNG or by path).")
-    s.add_argument("dataset")
+    s = sub.add_parser("export", help="export datasets to one npz, or to parquet (one file or shards)",
+                       description="Reads DATASET.parquet/ (or several, as one) and the sessions' views; writes one "
+                                   ".npz (images, masks, poses, class) or .parquet (images embedded as PNG or by path; "
+                                   "with --max-rows-per-file a folder of shards that datasets.load_dataset reads).")
+    s.add_argument("dataset", nargs="+")
     s.add_argument("--format", choices=("npz", "parquet"), default="npz")
     s.add_argument("--images", choices=("embed", "path", "none"), default="embed")
     s.add_argument("--out")
+    s.add_argument("--accepted-only", action="store_true", help="export only accepted rows")
+    s.add_argument("--image-size", type=int, metavar="S", help="resize every view to S x S (tip_2d follows)")
+    s.add_argument("--max-rows-per-file", type=int, metavar="N",
+                   help="parquet: write a folder of shards of at most N rows each")
+    s.add_argument("--root", help="the folder the sessions are in now, if they moved since labelling")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("inspect", help="contact sheets, plots and an HTML page of a dataset's fits",
@@ -329,7 +443,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.add_argument("--frames", help="comma-separated frame stems (default: the worst fits)")
     s.add_argument("--worst", type=int, default=12)
+    s.add_argument("--mesh", help="the phalanx mesh the dataset was labelled with (a dataset that does not store its "
+                                  "own: silhouettes are drawn with this one)")
+    s.add_argument("--tip-vertex", type=int, help="index of the tip vertex of --mesh")
     s.set_defaults(func=cmd_inspect)
+
+    s = sub.add_parser("merge", help="merge datasets into a new one",
+                       description="Reads DATASET.parquet/ folders (format 2 or 1); writes OUT/ with every session "
+                                   "once (masks copied, session paths relative to OUT or --root). Refuses datasets "
+                                   "of different settings and a session id found twice with different rows.")
+    s.add_argument("datasets", nargs="+", help="dataset folders")
+    s.add_argument("--out", required=True, help="the merged dataset folder (must not exist, unless --resume)")
+    s.add_argument("--root", help="store session paths relative to this folder (default: OUT)")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted merge into --out")
+    s.set_defaults(func=cmd_merge)
     for command in _subcommands(p):
         _add_common_options(command)
     return p

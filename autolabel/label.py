@@ -30,19 +30,21 @@ from . import __version__
 from . import settings as _settings
 from ._progress import CountProgress, StageTimes, progress_bar
 from .conventions import VIEWS
-from .datasets import DatasetWriter, make_row, mesh_metadata
+from .datasets import DatasetWriter, assign_session_ids, make_row, mesh_metadata, metadata, session_id_of
 from .errors import AutolabelError, SessionError, SettingsError
 from .fit import FitSettings, FrameTargets, result_name
 from .init import InitSettings
 from .losses import FitProblem
 from .meshes import Mesh, MeshArrays, builtin
-from .quality import QualitySettings, judge_track
+from .quality import QualitySettings, touch_reasons
 from .rasterizer import Pose
+from .scale import FingerScaleSettings, estimate_scale
 from .session import MaskSource, Session, open_session
 from .smooth import SmoothSettings, smooth_rotations
 from .targets import FramePrep, frame_targets, prepare_frame
 from .tips import TipSettings
-from .track import FittedFrames, SessionFits, fit_frames
+from .touches import TouchSummary, contact_point, summarize_touches, touch_errors
+from .track import FittedFrames, SessionFits, fit_frames, judge_fits
 
 __all__ = [
     "ChunkLabeller", "ChunkResult", "FrameProblem", "LabelJob", "LabelReport", "LabelSettings", "RunSettings",
@@ -67,6 +69,8 @@ class LabelSettings:
     context : frames fitted beyond each end of a chunk, so that smoothing and the trend and
         jump checks are two-sided at chunk edges as everywhere else (at least the largest
         smoothing half-window). Their fits serve as neighbours only.
+    finger_scale : the size of each session's finger relative to the mesh, fixed or
+        estimated (:mod:`autolabel.scale`).
     """
 
     fit: FitSettings = FitSettings()
@@ -76,6 +80,7 @@ class LabelSettings:
     smooth: SmoothSettings = SmoothSettings()
     chunk: int = 32
     context: int = 6
+    finger_scale: FingerScaleSettings = FingerScaleSettings()
 
     def __post_init__(self):
         if self.chunk < 1:
@@ -144,6 +149,7 @@ class RunSettings:
 def label_chunk(
     session: Session, stems: Sequence[str], masks, mesh: Mesh, settings: LabelSettings = LabelSettings(),
     own: slice = slice(None), run: RunSettings = RunSettings(), problems: Mapping[str, str] | None = None,
+    session_id: str | None = None,
 ) -> tuple[list[dict], dict]:
     """Rows for the frames ``stems[own]`` of consecutive ``stems``, and their refined masks.
 
@@ -161,6 +167,7 @@ def label_chunk(
     settings, run : what decides the labels, and how the run executes.
     problems : ``{stem: reason}`` for frames whose input cannot be used (from
         :meth:`~autolabel.session.MaskSource.masks`): rejected rows with that reason.
+    session_id : the rows' ``session_id``; default :func:`~autolabel.datasets.session_id_of` the session.
 
     Returns
     -------
@@ -168,45 +175,50 @@ def label_chunk(
     """
     track = fit_frames(session, stems, masks, mesh, settings, problems, run.lanes)
     first = session.stems.index(stems[0])
-    return judged_rows(session, track, first, mesh, settings, own)
+    return judged_rows(session, track, first, mesh, settings, own, session_id)
 
 
 def judged_rows(
     session: Session, track: FittedFrames, first: int, mesh: Mesh, settings: LabelSettings, own: slice,
+    session_id: str | None = None,
 ) -> tuple[list[dict], dict]:
     """Judge a fitted track (:func:`autolabel.quality.judge_track`) and make the rows of ``track[own]``.
 
-    ``first`` is the session index of the track's first frame. Returns ``(rows, refined)`` as
+    ``first`` is the session index of the track's first frame; ``session_id`` the rows'
+    (default :func:`~autolabel.datasets.session_id_of` the session). Returns ``(rows, refined)`` as
     :func:`label_chunk` does.
     """
     preps = track.preps
-    tips_2d = np.stack([p.tips for p in preps])
-    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
-    failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
-    tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
-    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
-                          session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]))
+    verdict, fitted, tip_err = judge_fits(session, track, settings)
     R = track.rotation
     R_out = smooth_rotations(R, verdict.smoothed, verdict.half_window, settings.smooth.order, fill=True)
     R_out = np.where(fitted[:, None, None], R_out, R)
     t_out = verdict.tips - R_out @ np.asarray(mesh.tip, np.float64)
+    touch = np.stack([p.touch_mm for p in preps])
+    contact = np.full(touch.shape, np.nan)
+    posed = np.asarray(mesh.vertices, np.float64) @ R_out[fitted].transpose(0, 2, 1) + t_out[fitted, None]
+    contact[fitted] = contact_point(posed)
+    touch_err, touch_height = touch_errors(contact, touch)
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
         base: dict[str, Any] = dict(
-            session=session.name, frame=p.stem, index=first + i, hand=session.hand, digit=session.digit,
-            label=p.label or session.digit, session_path=str(session.path))
+            session=session.name, session_id=session_id or session_id_of(session), frame=p.stem, index=first + i,
+            hand=session.hand, digit=session.digit,
+            label=p.label or session.digit, session_path=str(session.path), touch=touch[i])
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))
             continue
         reasons = verdict.reasons[i] if fitted[i] else ["solver: non-finite pose"]
+        off_touch = touch_reasons(touch_err[i], touch_height[i], settings.quality)
         rows.append(make_row(
             **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=verdict.tips[i], tip_fit=track.tip[i],
             tip_2d_rear=p.tips[0], tip_2d_top=p.tips[1], iou_rear=track.iou[i, 0], iou_top=track.iou[i, 1],
             loss=float(track.loss[i]), steps=int(track.steps[i]), tip_error_2d_rear=float(tip_err[i, 0]),
-            tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(verdict.accepted[i]), reason="; ".join(reasons),
-            result=result_name(track.result[i]),
+            tip_error_2d_top=float(tip_err[i, 1]), accepted=bool(verdict.accepted[i]) and not off_touch,
+            reason="; ".join(reasons + off_touch), result=result_name(track.result[i]), contact=contact[i],
+            touch_error_mm=float(touch_err[i]), touch_height_mm=float(touch_height[i]),
         ))
     refined = {p.stem: p.refined for p in preps[own] if p.refined}
     return rows, refined
@@ -228,10 +240,15 @@ class LabelReport:
     seconds : the run's wall-clock time.
     stage_seconds : where that time went: ``open`` (sessions, preprocessing), ``masks``
         (reading views and masks, segmenting), ``tips``, ``targets`` (targets and starts),
-        ``fit``, ``measure``, ``judge`` and ``write``; summed over the workers.
+        ``fit``, ``measure``, ``judge``, ``write`` and ``scale`` (the finger-scale steps);
+        summed over the workers.
+    touches : how the rows written agree with the sessions' touches, or None where no
+        fitted row has a touch down.
+    finger_scales : ``{session: finger_scale metadata}`` of the sessions labelled in this run:
+        ``scale``, ``estimated``, and for an estimate its ``frames``, ``steps``, ``curvature``.
     failures : ``{session: error}`` for the sessions that could not be labelled (whole or
-        in part) under ``RunSettings.continue_on_error``; the dataset then says it is
-        incomplete.
+        in part) under ``RunSettings.continue_on_error``; those sessions stay unfinished in
+        the dataset (resume them once their input is fixed).
     workers : the processes or actors that labelled (1: this process).
     """
 
@@ -241,8 +258,17 @@ class LabelReport:
     skipped_chunks: int
     seconds: float
     stage_seconds: Mapping[str, float] = field(default_factory=dict)
+    touches: TouchSummary | None = None
+    finger_scales: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     failures: Mapping[str, str] = field(default_factory=dict)
     workers: int = 1
+
+    def scale_summary(self) -> str:
+        """One line on the finger scales (``""`` where every session used the mesh as it is)."""
+        parts = [f"{name} {entry['scale']:.3f}" + (f" (estimated from {entry['frames']} frames)"
+                                                    if entry.get("estimated") else " (fixed)")
+                 for name, entry in self.finger_scales.items() if entry.get("estimated") or entry["scale"] != 1.0]
+        return "finger scale: " + ", ".join(parts) if parts else ""
 
 
 @dataclass(frozen=True)
@@ -252,17 +278,23 @@ class LabelJob:
     Attributes
     ----------
     sessions : the opened sessions (a chunk names its session by index).
-    meshes : the phalanx of each digit.
+    session_ids : each session's id in the dataset (:func:`~autolabel.datasets.assign_session_ids`).
+    meshes : the phalanx of each digit, at scale 1.
     settings : what decides the labels.
     segmenter : for the sessions without masks (``None``: the built-in one).
     lanes : :attr:`RunSettings.lanes`.
+    scales : ``{session index: finger_scale metadata}`` known before the run (a fixed scale,
+        or the one stored with a resumed session's finished chunks); a session missing here
+        has its scale estimated by the worker that starts it (:func:`~autolabel.scale.estimate_scale`).
     """
 
     sessions: tuple[Session, ...]
+    session_ids: tuple[str, ...]
     meshes: Mapping[str, Mesh]
     settings: LabelSettings
     segmenter: Callable | None = None
     lanes: int = 1
+    scales: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
 
     def chunks(self, session: int) -> int:
         """How many chunks session ``session`` has."""
@@ -284,6 +316,7 @@ class ChunkResult:
     rows : :func:`autolabel.datasets.make_row` rows, one per frame of the chunk.
     refined : ``{stem: [refined mask per view]}`` of the fitted frames.
     stage_seconds : the worker's seconds per stage for this chunk.
+    finger_scale : the session's ``finger_scale`` metadata, as the chunk was labelled with it.
     """
 
     session: int
@@ -291,6 +324,7 @@ class ChunkResult:
     rows: list[dict]
     refined: Mapping[str, Any]
     stage_seconds: Mapping[str, float]
+    finger_scale: Mapping[str, Any] = field(default_factory=dict)
 
 
 class ChunkLabeller:
@@ -301,7 +335,8 @@ class ChunkLabeller:
     (:class:`~autolabel.track.SessionFits`), so that a chunk's rows do not depend on which
     worker labels it, nor on what that worker labelled before. The fits of the session
     last labelled are kept for its next chunk (whose context overlaps them); call chunks
-    of a session in order to reuse them.
+    of a session in order to reuse them. A session's finger scale is the one given (by
+    :meth:`label` or the job), else estimated when the worker starts the session.
     """
 
     def __init__(self, job: LabelJob):
@@ -309,31 +344,40 @@ class ChunkLabeller:
         self.times = StageTimes()
         self._session: int | None = None
         self._fits: SessionFits | None = None
+        self._mesh: Mesh | None = None
+        self._scale: Mapping[str, Any] = {}
 
-    def label(self, session: int, chunk: int) -> ChunkResult:
-        """Label chunk ``chunk`` of the job's session ``session``."""
+    def label(self, session: int, chunk: int, scale: Mapping[str, Any] | None = None) -> ChunkResult:
+        """Label chunk ``chunk`` of the job's session ``session`` (``scale``: its finger scale, if known)."""
         job, before = self.job, dict(self.times.seconds)
         s, st = job.sessions[session], job.settings
-        if self._fits is None or self._session != session:
-            self._fits, self._session = None, None  # let the last session's go first
-            with self.times("masks"):
-                source = MaskSource(s, job.segmenter)
-            self._fits = SessionFits(s, source, job.meshes[s.digit], st, job.lanes, self.times)
-            self._session = session
+        if self._fits is None or self._mesh is None or self._session != session:
+            self._fits, self._mesh, self._session = None, None, None  # let the last session's go first
+            source = MaskSource(s, job.segmenter)
+            base = job.meshes[s.digit]
+            known = scale if scale is not None else job.scales.get(session)
+            if known is None:
+                known = estimate_scale(s, source, base, st, job.lanes, self.times).to_json()
+            factor = known["scale"]
+            self._mesh = base if factor == 1.0 else base.scaled(factor)
+            self._fits = SessionFits(s, source, self._mesh, st, job.lanes, self.times)
+            self._session, self._scale = session, dict(known)
         n = len(s.stems)
         start, end = chunk * st.chunk, min((chunk + 1) * st.chunk, n)
         lo, hi = max(0, start - st.context), min(n, end + st.context)
         track = self._fits.frames(lo, hi)
         with self.times("judge"):
-            rows, refined = judged_rows(s, track, lo, job.meshes[s.digit], st, slice(start - lo, end - lo))
+            rows, refined = judged_rows(s, track, lo, self._mesh, st, slice(start - lo, end - lo),
+                                        job.session_ids[session])
         spent = {k: v - before.get(k, 0.0) for k, v in self.times.seconds.items()}
-        return ChunkResult(session, chunk, rows, refined, spent)
+        return ChunkResult(session, chunk, rows, refined, spent, self._scale)
 
 
 def label_sessions(
     sessions: Sequence, out, settings: LabelSettings = LabelSettings(), mesh: Mesh | None = None,
     hand: str | None = None, digit: str | None = None, resume: bool = False, segmenter: Callable | None = None,
-    progress: bool = True, run: RunSettings = RunSettings(),
+    progress: bool = True, run: RunSettings = RunSettings(), session_ids: Sequence[str] | None = None,
+    session_root=None,
 ) -> LabelReport:
     """Label every frame of ``sessions`` into the dataset directory ``out``.
 
@@ -354,6 +398,11 @@ def label_sessions(
     segmenter : a :class:`~autolabel.segment.Segmenter` for sessions without masks.
     progress : show progress on stderr (preprocessing, then the frames labelled).
     run : how the run executes (:class:`RunSettings`; not stored, never blocks a resume).
+    session_ids : one id per session (``--session-id``); default each session's
+        :func:`~autolabel.datasets.session_id_of`, from its folder name and content. Rows, part files and resume
+        know a session by its id, so two sessions that share a folder name do not collide.
+    session_root : the folder that the dataset stores session paths relative to (``--root``);
+        default the dataset folder. Readers can point it elsewhere (``load(..., root=)``).
 
     Raises
     ------
@@ -370,24 +419,31 @@ def label_sessions(
     times = StageTimes()
     failures: dict[str, str] = {}
     with times("open"):
-        opened = _open_sessions(sessions, hand, digit, progress, failures if run.continue_on_error else None)
-    names = [s.name for s in opened]
-    if len(set(names)) != len(names):
-        raise SessionError(f"two sessions share a folder name: {names}")
+        kept = _open_sessions(sessions, hand, digit, progress, failures if run.continue_on_error else None)
+    opened = [s for _, s in kept]
+    if session_ids is not None and len(session_ids) != len(sessions):
+        raise SettingsError(f"{len(session_ids)} session id(s) given for {len(sessions)} session(s); give one per "
+                            "session")
+    ids = assign_session_ids(opened, None if session_ids is None else [session_ids[i] for i, _ in kept])
     if not opened:
-        return LabelReport(Path(out), 0, 0, 0, time.perf_counter() - t0, dict(times.seconds), failures)
+        return LabelReport(Path(out), 0, 0, 0, time.perf_counter() - t0, dict(times.seconds), failures=failures)
     meshes = {s.digit: mesh if mesh is not None else builtin(s.digit) for s in opened}
     metadata = {
         "settings": settings.to_json(),
         "mesh": {d: mesh_metadata(m) for d, m in sorted(meshes.items())},
-        "rig": {s.name: s.rig.to_json() for s in opened},
+        "rig": {ids[s.path]: s.rig.to_json() for s in opened},
         "version": __version__,
     }
-    job = LabelJob(tuple(opened), meshes, settings, segmenter, run.lanes)
-    writer = DatasetWriter(out, metadata, resume=resume)
+    infos = {ids[s.path]: {"session": s.name, "session_path": str(s.path), "hand": s.hand, "digit": s.digit}
+             for s in opened}
+    writer = DatasetWriter(out, metadata, resume=resume, sessions=infos, session_root=session_root)
+    sids = tuple(ids[s.path] for s in opened)
+    job = LabelJob(tuple(opened), sids, meshes, settings, segmenter, run.lanes, _known_scales(sids, writer, settings))
     accepted = frames = 0
+    scales: dict[str, dict] = {}
+    touched: list[dict] = []
     chunks = [(i, c) for i in range(len(opened)) for c in range(job.chunks(i))]
-    pending = [(i, c) for i, c in chunks if not writer.is_done(opened[i].name, c)]
+    pending = [(i, c) for i, c in chunks if not writer.is_done(sids[i], c)]
     done = sum(job.chunk_frames(i, c) for i, c in chunks) - sum(job.chunk_frames(i, c) for i, c in pending)
     bar = progress_bar(sum(len(s.stems) for s in opened), initial=done, desc="label", enabled=progress)
     logger.info("%s: %d sessions, %d of %d chunks to label", out, len(opened), len(pending), len(chunks))
@@ -396,33 +452,41 @@ def label_sessions(
         with label_chunks(job, pending, run, failures) as labelled:
             workers = labelled.workers
             for result in labelled:
-                s = opened[result.session]
+                s, sid = opened[result.session], sids[result.session]
                 times.add(result.stage_seconds)
+                scales[sid] = dict(result.finger_scale)
                 with times("write"):
-                    _write_chunk(writer, s, result)
+                    _write_chunk(writer, s, sid, result)
                 frames += len(result.rows)
                 accepted += sum(bool(r["accepted"]) for r in result.rows)
+                touched += [r for r in result.rows if np.isfinite(r["touch_error_mm"])]
                 bar.set_postfix_str(f"{s.name}: {accepted}/{frames} accepted", refresh=False)
                 bar.update(job.chunk_frames(result.session, result.chunk))
-        if not failures:
-            writer.finish()
+        failed = {i for i, s in enumerate(opened) if s.name in failures}
+        writer.finish([sid for i, sid in enumerate(sids) if i not in failed])
     finally:
         writer.close()
         bar.close()
+    touches = summarize_touches(*(np.array([r[k] for r in touched], float).reshape(-1)
+                                  for k in ("touch_error_mm", "touch_height_mm", "accepted"))) if touched else None
     return LabelReport(Path(out), frames, accepted, len(chunks) - len(pending), time.perf_counter() - t0,
-                       dict(times.seconds), failures, workers)
+                       dict(times.seconds), touches, scales, failures, workers)
 
 
-def _open_sessions(sessions: Sequence, hand, digit, progress: bool, failures: dict | None) -> list[Session]:
-    """Open (and preprocess) the sessions; with ``failures``, record the ones that cannot be used and go on."""
+def _open_sessions(sessions: Sequence, hand, digit, progress: bool,
+                   failures: dict | None) -> list[tuple[int, Session]]:
+    """Open (and preprocess) the sessions, each with its index in ``sessions``.
+
+    With ``failures``, a session that cannot be used is recorded there and the others are opened.
+    """
     opened = []
-    for s in sessions:
+    for i, s in enumerate(sessions):
         if isinstance(s, Session):
-            opened.append(s)
+            opened.append((i, s))
             continue
         bar = CountProgress(f"preprocess {Path(s).name}", progress)
         try:
-            opened.append(open_session(s, hand, digit, progress=bar))
+            opened.append((i, open_session(s, hand, digit, progress=bar)))
         except AutolabelError as e:
             if failures is None:
                 raise
@@ -433,14 +497,33 @@ def _open_sessions(sessions: Sequence, hand, digit, progress: bool, failures: di
     return opened
 
 
-def _write_chunk(writer: DatasetWriter, session: Session, result: ChunkResult) -> None:
+def _known_scales(sids: Sequence[str], writer: DatasetWriter, settings: LabelSettings) -> dict[int, dict[str, Any]]:
+    """Return the finger scales known before labelling: fixed, or those of a resumed session's finished chunks.
+
+    The sessions left out have theirs estimated (:class:`ChunkLabeller`).
+    """
+    fs = settings.finger_scale
+    if not fs.estimate:
+        return {i: {"scale": fs.scale, "estimated": False} for i in range(len(sids))}
+    started = {name for name, _ in writer.done_chunks()}
+    known = {}
+    for i, sid in enumerate(sids):
+        if sid in started:
+            stored = metadata(writer.root, session=sid).get("finger_scale", {}).get(sid)
+            if stored is not None:
+                known[i] = stored
+    return known
+
+
+def _write_chunk(writer: DatasetWriter, session: Session, sid: str, result: ChunkResult) -> None:
     """Write a chunk's refined masks, then its part file (the one writer of the dataset)."""
     for row in result.rows:
         masks = result.refined.get(row["frame"])
         if masks:
             for j, v in enumerate(VIEWS):
-                row[f"mask_{v}"] = writer.write_mask(session.name, v, row["frame"], masks[j])
-    writer.write_chunk(session.name, result.chunk, result.rows, metadata={"rig": {session.name: session.rig.to_json()}})
+                row[f"mask_{v}"] = writer.write_mask(sid, v, row["frame"], masks[j])
+    writer.write_chunk(sid, result.chunk, result.rows, metadata={"rig": {sid: session.rig.to_json()},
+                                                                "finger_scale": {sid: dict(result.finger_scale)}})
 
 
 @dataclass
@@ -487,10 +570,12 @@ def frame_problem(
                          settings.tips)
     if prep.reason:
         raise SessionError(f"{session.path}: frame {stem} is not fitted: {prep.reason}")
+    if session.touches is not None:
+        prep.touch_mm = session.touches.at(stem)
     arrays = MeshArrays.from_mesh(mesh)
     frames: FrameTargets = frame_targets([prep], session.rig, session.hand, session.digit, arrays, settings.fit,
                                          settings.init)
     first = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
     problem = FitProblem(arrays, session.rig.stacked(VIEWS), first(frames.views), settings.fit.stage_losses()[0],
-                         settings.fit.silhouette)
+                         settings.fit.silhouette, first(frames.touch))
     return FrameProblem(stem, prep, problem, first(frames.init))

@@ -15,7 +15,9 @@ Scheduling: the pending chunks of a session, in order, are one piece of work; an
 takes the largest piece nobody has started, and when there is none it takes the back half
 of the largest piece another worker is still on, if that half holds at least
 ``2 × restart_every`` frames (a worker new to a session fits the run its first chunk's
-context reaches into again, and builds the session's segmenter). So two workers share one
+context reaches into again, and builds the session's segmenter) and the session's finger
+scale is known (fixed, stored by a resumed run, or estimated by the worker that started the
+session and sent with each chunk), so that every chunk of a session uses one scale. So two workers share one
 long session as well as two short ones. Each worker has one chunk at a time: its next chunk
 is sent as soon as its last one is back.
 
@@ -173,14 +175,17 @@ def _portable(error: BaseException) -> BaseException:
         return RuntimeError(f"{type(error).__name__}: {error}")
 
 
-def _label_one(labeller, session: int, chunk: int, capture: bool) -> _Reply:
-    """Label one chunk, the worker's log records (with ``capture``) and any exception made values."""
+def _label_one(labeller, session: int, chunk: int, scale, capture: bool) -> _Reply:
+    """Label one chunk; its reply holds the worker's log records (with ``capture``) and any exception, as values.
+
+    ``scale`` is the session's finger scale where it is known (else the worker estimates it).
+    """
     handler = _Records()
     root = logging.getLogger()
     if capture:
         root.addHandler(handler)
     try:
-        return _Reply(session, chunk, labeller.label(session, chunk), records=handler.records)
+        return _Reply(session, chunk, labeller.label(session, chunk, scale), records=handler.records)
     except Exception as e:  # noqa: BLE001 - a failure is a value here; the scheduler decides
         return _Reply(session, chunk, None, _portable(e), traceback.format_exc(), handler.records)
     finally:
@@ -205,14 +210,14 @@ class _Serial:
     def start(self, n: int) -> list[int]:
         return [0]
 
-    def submit(self, worker: int, session: int, chunk: int) -> None:
+    def submit(self, worker: int, session: int, chunk: int, scale=None) -> None:
         import jax
 
         if self.device is None:
-            reply = _label_one(self.labeller, session, chunk, capture=False)
+            reply = _label_one(self.labeller, session, chunk, scale, capture=False)
         else:
             with jax.default_device(jax.devices(self.device)[0]):
-                reply = _label_one(self.labeller, session, chunk, capture=False)
+                reply = _label_one(self.labeller, session, chunk, scale, capture=False)
         self.replies.append((worker, reply))
 
     def wait(self) -> list[tuple[int, _Reply | _Lost]]:
@@ -281,8 +286,8 @@ class _Processes:
             self.conns[w].send(("job", self.job))
         return workers
 
-    def submit(self, worker: int, session: int, chunk: int) -> None:
-        self.conns[worker].send(("chunk", (session, chunk)))
+    def submit(self, worker: int, session: int, chunk: int, scale=None) -> None:
+        self.conns[worker].send(("chunk", (session, chunk, scale)))
 
     def wait(self) -> list[tuple[int, _Reply | _Lost]]:
         from multiprocessing.connection import wait
@@ -345,8 +350,8 @@ class _RayWorker:
 
         self.labeller = ChunkLabeller(job)
 
-    def label(self, session: int, chunk: int) -> _Reply:
-        return _label_one(self.labeller, session, chunk, capture=True)
+    def label(self, session: int, chunk: int, scale=None) -> _Reply:
+        return _label_one(self.labeller, session, chunk, scale, capture=True)
 
 
 class _Ray:
@@ -379,8 +384,8 @@ class _Ray:
     def start(self, n: int) -> list[int]:
         return [self._spawn() for _ in range(n)]
 
-    def submit(self, worker: int, session: int, chunk: int) -> None:
-        self.calls[self.actors[worker].label.remote(session, chunk)] = worker
+    def submit(self, worker: int, session: int, chunk: int, scale=None) -> None:
+        self.calls[self.actors[worker].label.remote(session, chunk, scale)] = worker
 
     def wait(self) -> list[tuple[int, _Reply | _Lost]]:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
@@ -456,6 +461,7 @@ class ChunkStream:
     def __init__(self, job, pending: Sequence[tuple[int, int]], run, failures: dict[str, str]):
         self.job, self.run, self.failures = job, run, failures
         self.pieces = _pieces(pending)
+        self.scales: dict[int, Any] = dict(job.scales)  # finger scales known so far, by session index
         self._owns_ray = False
         self._pool, self._ids = self._start_pool(pending)
         self.workers = len(self._ids)
@@ -518,7 +524,7 @@ class ChunkStream:
                         current[w] = self._next_piece(current)
                     if current[w]:
                         busy[w] = current[w].popleft()
-                        pool.submit(w, *busy[w])
+                        pool.submit(w, *busy[w], self.scales.get(busy[w][0]))
 
         while True:
             feed()
@@ -549,6 +555,7 @@ class ChunkStream:
                 for record in reply.records:
                     logging.getLogger(record.name).handle(record)
                 if reply.error is None:
+                    self.scales.setdefault(reply.session, reply.result.finger_scale)
                     results.append(reply.result)
                 else:
                     try:
@@ -584,7 +591,11 @@ class ChunkStream:
             return self.pieces.pop(0)
         if not current:
             return deque()
-        largest = max(current.values(), key=len)
+        # A session whose finger scale is still being estimated is not shared: the scale is sent with each chunk.
+        shared = [piece for piece in current.values() if piece and piece[0][0] in self.scales]
+        if not shared:
+            return deque()
+        largest = max(shared, key=len)
         half = len(largest) // 2
         back = list(largest)[len(largest) - half:]
         if half and sum(self.job.chunk_frames(s, c) for s, c in back) >= _min_split_frames(self.job):

@@ -25,7 +25,8 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "quality_reasons"]
+__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "isolated_fits", "neighbour_jumps",
+           "quality_reasons", "touch_reasons"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,13 @@ class QualitySettings:
         finger, but is not skin-coloured. On raw synthetic sessions real fingers scored
         0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
-        most this far apart (RMS, mm); farther, the views found different things.
+        most this far apart (RMS, mm); farther, the views found different things. Tips on
+        the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
+        3 mm rejects 2.6 % of the noisy masks' frames, every one with a 2D tip > 5 px off.
+    max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
+        contact point may lie at most this far from the touch on the screen (in its plane),
+        and at most this far above or below the screen (:func:`touch_reasons`); None: not
+        checked.
     """
 
     min_iou: float = 0.3
@@ -76,7 +83,10 @@ class QualitySettings:
     trend_half_window: int = 5
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
-    max_ray_gap_mm: float = 10.0
+    max_ray_gap_mm: float = 3.0
+    unconfirmed_neighbours: int = 2
+    max_touch_error_mm: float | None = None
+    max_touch_height_mm: float | None = None
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -123,6 +133,22 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
     return out
 
 
+def isolated_fits(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
+    """Per frame, its fitted neighbours within ``half_window`` frames when none of them passed, else 0.
+
+    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames.
+    """
+    fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
+    n = len(fitted)
+    out = np.zeros(n, int)
+    for i in range(n):
+        lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
+        near = np.r_[lo:i, i + 1:hi]
+        if not passed[near].any():
+            out[i] = int(fitted[near].sum())
+    return out
+
+
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
     skin=(np.nan, np.nan), ray_gap_mm: float = np.nan,
@@ -156,6 +182,23 @@ def quality_reasons(
     max_jump = q.max_jump_mm * 30.0 / max(fps, 1e-6)
     if jump_mm > max_jump:
         reasons.append(f"jump {jump_mm:.1f} mm > {max_jump:.1f}")
+    return reasons
+
+
+def touch_reasons(error_mm: float, height_mm: float, q: QualitySettings) -> list[str]:
+    """Why a label disagrees with its frame's touch (empty: it agrees, or the frame has no touch).
+
+    Parameters
+    ----------
+    error_mm, height_mm : :func:`autolabel.touches.touch_errors` of the label's contact point
+        (NaN: no touch, passes).
+    q : the thresholds ``max_touch_error_mm`` and ``max_touch_height_mm``.
+    """
+    reasons = []
+    if q.max_touch_error_mm is not None and error_mm > q.max_touch_error_mm:
+        reasons.append(f"touch error {error_mm:.1f} mm > {q.max_touch_error_mm}")
+    if q.max_touch_height_mm is not None and abs(height_mm) > q.max_touch_height_mm:
+        reasons.append(f"touching {height_mm:+.1f} mm off the screen (at most {q.max_touch_height_mm})")
     return reasons
 
 
@@ -233,6 +276,15 @@ def judge_track(
         worst = over[np.argmax(z[over])]
         reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
         use[worst] = False
+    # A fit that passes where every fitted neighbour failed agrees with nothing around it: the
+    # front end that failed next door is likely wrong here too, only less visibly.
+    k = quality.trend_half_window
+    failed_around = isolated_fits(fitted, use, k)
+    if quality.unconfirmed_neighbours > 0:
+        for i in np.flatnonzero(use & (failed_around >= quality.unconfirmed_neighbours)):
+            reasons[i].append(f"unconfirmed: its {failed_around[i]} fitted neighbours within {k} frames all failed "
+                              "their checks")
+    use &= np.array([not r for r in reasons], bool)
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)
     sigma = smooth.sigma_factor * noise_sigma(tips, use)
