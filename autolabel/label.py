@@ -249,7 +249,7 @@ class LabelReport:
     failures : ``{session: error}`` for the sessions that could not be labelled (whole or
         in part) under ``RunSettings.continue_on_error``; those sessions stay unfinished in
         the dataset (resume them once their input is fixed).
-    workers : the processes or actors that labelled (1: this process).
+    workers : the processes or actors that labelled (1: this process; 0: nothing was left to label).
     """
 
     out: Path
