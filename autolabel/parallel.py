@@ -117,7 +117,7 @@ def set_up_worker(setup: WorkerSetup) -> None:
         try:
             jax.devices()
         finally:
-            os.sched_setaffinity(0, allowed)
+            _set_affinity_of_all_threads(allowed)
     if setup.device is not None:
         jax.config.update("jax_default_device", jax.devices(setup.device)[0])
     if setup.threads is not None:
@@ -128,6 +128,24 @@ def set_up_worker(setup: WorkerSetup) -> None:
     from ._progress import _warning_record
 
     warnings.showwarning = _warning_record
+
+
+def _set_affinity_of_all_threads(cores) -> None:
+    """Allow every thread of this process ``cores``.
+
+    A thread inherits the affinity of the thread that creates it, and ``sched_setaffinity(0)``
+    sets the calling thread's alone: the threads XLA started meanwhile would stay on the
+    first cores (every worker's on the same ones) if only this thread got them back.
+    """
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]
+    for tid in threads:
+        try:
+            os.sched_setaffinity(tid, cores)
+        except OSError:  # a thread that ended meanwhile
+            pass
 
 
 # ----------------------------------------------------------------------------- one chunk
@@ -475,7 +493,11 @@ class ChunkStream:
             import ray
 
             if not ray.is_initialized():
-                ray.init(address=run.address, logging_level=logging.WARNING, configure_logging=False)
+                with warnings.catch_warnings():
+                    # Ray starts its local processes by fork + exec (subprocess), which JAX's warning cannot tell
+                    # from a fork that goes on running Python.
+                    warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+                    ray.init(address=run.address, logging_level=logging.WARNING, configure_logging=False)
                 self._owns_ray = True
             resources = ray.cluster_resources()
             gpu = run.device == "gpu" or (run.device is None and resources.get("GPU", 0) >= 1)
