@@ -207,3 +207,22 @@ def test_cli_settings_from_a_labelled_dataset(serial, tmp_path, capsys):
     assert cli.main(["label", "--print-config", "--settings-from", str(serial[0]), "--jobs", "3"]) == 0
     label, run = parse_config(capsys.readouterr().out)
     assert label == SETTINGS and run.jobs == 3
+
+
+def test_continue_on_error_labels_the_other_sessions(sessions, serial, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "rig.json").write_text("{not json")
+    out = tmp_path / "partial.parquet"
+    argv = ["label", str(broken), str(sessions[0]), "--out", str(out), "--chunk", "8", "--jobs", "1", "-q",
+            "--session-id", "bad", "--session-id", "good"]
+    assert cli.main([*argv, "--continue-on-error"]) == 1  # a session failed: status 1 once the others are done
+    err = capsys.readouterr().err
+    assert "1 of 2 sessions failed (broken)" in err and "rig.json" in err
+    d = load(out)
+    assert set(d["session_id"]) == {"good"} and len(d["frame"]) == FRAMES[0] + 1
+    want = {k: v for k, v in _rows(serial[0]).items() if k[0] == "s1"}
+    _same_rows(_rows(out), want)
+    # Without the option the first bad session stops the run, naming its file.
+    assert cli.main([*argv[:-4], "--out", str(tmp_path / "stopped.parquet")]) == 1
+    assert "broken" in capsys.readouterr().err and not (tmp_path / "stopped.parquet").exists()
