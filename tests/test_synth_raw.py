@@ -63,7 +63,7 @@ def test_same_seed_gives_the_same_bytes(cluttered, tmp_path):
     again = _small(tmp_path / "again")
     files = sorted(p.relative_to(cluttered.path) for p in cluttered.path.rglob("*")
                    if p.is_file() and p.parts[len(cluttered.path.parts)] != "rendered")
-    assert len(files) == N_SMALL + 3  # frames, rig.json, session.json, truth.npz
+    assert len(files) == N_SMALL + 4  # frames, rig.json, session.json, touches.csv, truth.npz
     for f in files:
         assert (again.path / f).read_bytes() == (cluttered.path / f).read_bytes(), f
     one, two = (synth.make_raw_session(tmp_path / f"seed{k}", "right", "index", "tap", 2, SMALL_STILL, seed=k,
