@@ -37,7 +37,7 @@ import numpy as np
 
 from autolabel import synth
 from autolabel.conventions import VIEWS
-from autolabel.datasets import load
+from autolabel.datasets import load, metadata
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.losses import FitProblem
 from autolabel.meshes import MeshArrays, builtin
@@ -56,8 +56,9 @@ def with_touch_weight(settings: LabelSettings, weight: float) -> LabelSettings:
 
 
 def label(paths, out: Path, settings: LabelSettings):
+    """Label ``paths`` into ``out`` (a finished dataset there from an earlier run with ``--data`` is reused)."""
     t0 = time.perf_counter()
-    report = label_sessions(paths, out, settings, progress=False)
+    report = label_sessions(paths, out, settings, progress=False, resume=out.exists())
     return load(out), report, time.perf_counter() - t0
 
 
@@ -194,7 +195,8 @@ def finger_size(tmp: Path, n: int, quick: bool) -> None:
           f"{'est/true':>8s} {'accepted b/t/e':>14s}")
     for (s, k), truth in truths.items():
         name = names[(s, k)]
-        got = est_report.finger_scales[name]["scale"]
+        sid = str(est_d["session_id"][np.flatnonzero(est_d["session"] == name)[0]])
+        got = metadata(tmp / "scale_estimated.parquet", session=sid)["finger_scale"][sid]["scale"]
         med = []
         accepted = []
         for d in (builtin_d, true_d[s], est_d):
@@ -225,13 +227,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--quick", action="store_true", help="24 frames, one touch weight, clean finger sizes only")
-    ap.add_argument("--data", type=Path, help="a folder for the sessions and datasets (default: a temporary one)")
+    ap.add_argument("--data", type=Path, help="a folder for the sessions and datasets (default: a temporary one); "
+                                              "datasets already there are reused")
+    ap.add_argument("--only", choices=("touches", "size"), help="one of the two parts")
     args = ap.parse_args()
     n = 24 if args.quick else args.frames
     tmp = args.data or Path(tempfile.mkdtemp(prefix="bench_touch_scale_"))
     print(f"device {jax.devices()[0]}; data in {tmp}")
-    touches(tmp, n, (10.0,) if args.quick else (3.0, 10.0, 30.0))
-    finger_size(tmp, n, args.quick)
+    if args.only != "size":
+        touches(tmp, n, (10.0,) if args.quick else (3.0, 10.0, 30.0))
+    if args.only != "touches":
+        finger_size(tmp, n, args.quick)
 
 
 if __name__ == "__main__":
