@@ -18,8 +18,20 @@ with every pose free, at the truth.
 
     python benchmarks/bench_touch_scale.py [--frames 48] [--quick]
 
-Measured: see the note of the change that added this file (figures depend on the machine
-only through time).
+    python benchmarks/bench_touch_scale.py --data DIR --only size   # reuse DIR's sessions and datasets
+
+Measured (48 frames a session, 2-core CPU). Touches, accepted labels at touch-down frames,
+touch error median (mm) with the term off → weight 3 / 10 / 30 per mm²: clean press 0.28 →
+0.18 / 0.14 / 0.08, noisy press 0.85 → 0.70 / 0.62 / 0.50, noisy thumb taps 0.98 → 1.22 /
+0.85 / 0.45; heights at contact within ±0.2 mm (median) throughout; 3D tip error at those
+frames 1.84 → 1.52 mm (noisy press, weight 10) and unchanged over all frames (1.66 mm).
+Finger size, scale recovered for 0.8× / 1.0× / 1.25× fingers: clean masks +3.1 / +1.8 /
++1.5 %, noisy masks +6.2 / 0.0 / +4.0 %; with exact masks (the control) −0.9 / +0.1 /
+−0.6 %, so most of the bias is the test bed's masks (OpenCV's fill adds the pixels the
+outline touches). Tip error estimated / true mesh: 0.98, 1.04, 1.02 clean; 1.04, 1.00, 1.12
+noisy (built-in mesh: 0.38, 0.20, 1.31 mm clean against 0.18, 0.20, 0.27 with the truth).
+Length and width scales: width 4–5× the curvature of length, correlation +0.06 to +0.18, so
+they are separately observable; one shared scale is estimated for now.
 """
 
 from __future__ import annotations
