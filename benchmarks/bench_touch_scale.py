@@ -18,8 +18,20 @@ with every pose free, at the truth.
 
     python benchmarks/bench_touch_scale.py [--frames 48] [--quick]
 
-Measured: see the note of the change that added this file (figures depend on the machine
-only through time).
+    python benchmarks/bench_touch_scale.py --data DIR --only size   # reuse DIR's sessions and datasets
+
+Measured (48 frames a session, 2-core CPU). Touches, accepted labels at touch-down frames,
+touch error median (mm) with the term off → weight 3 / 10 / 30 per mm²: clean press 0.28 →
+0.18 / 0.14 / 0.08, noisy press 0.85 → 0.70 / 0.62 / 0.50, noisy thumb taps 0.98 → 1.22 /
+0.85 / 0.45; heights at contact within ±0.2 mm (median) throughout; 3D tip error at those
+frames 1.84 → 1.52 mm (noisy press, weight 10) and unchanged over all frames (1.66 mm).
+Finger size, scale recovered for 0.8× / 1.0× / 1.25× fingers: clean masks +3.1 / +1.8 /
++1.5 %, noisy masks +6.2 / 0.0 / +4.0 %; with exact masks (the control) −0.9 / +0.1 /
+−0.6 %, so most of the bias is the test bed's masks (OpenCV's fill adds the pixels the
+outline touches). Tip error estimated / true mesh: 0.98, 1.04, 1.02 clean; 1.04, 1.00, 1.12
+noisy (built-in mesh: 0.38, 0.20, 1.31 mm clean against 0.18, 0.20, 0.27 with the truth).
+Length and width scales: width 4–5× the curvature of length, correlation +0.06 to +0.18, so
+they are separately observable; one shared scale is estimated for now.
 """
 
 from __future__ import annotations
@@ -37,7 +49,7 @@ import numpy as np
 
 from autolabel import synth
 from autolabel.conventions import VIEWS
-from autolabel.datasets import load
+from autolabel.datasets import load, metadata
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.losses import FitProblem
 from autolabel.meshes import MeshArrays, builtin
@@ -56,8 +68,9 @@ def with_touch_weight(settings: LabelSettings, weight: float) -> LabelSettings:
 
 
 def label(paths, out: Path, settings: LabelSettings):
+    """Label ``paths`` into ``out`` (a finished dataset there from an earlier run with ``--data`` is reused)."""
     t0 = time.perf_counter()
-    report = label_sessions(paths, out, settings, progress=False)
+    report = label_sessions(paths, out, settings, progress=False, resume=out.exists())
     return load(out), report, time.perf_counter() - t0
 
 
@@ -194,7 +207,8 @@ def finger_size(tmp: Path, n: int, quick: bool) -> None:
           f"{'est/true':>8s} {'accepted b/t/e':>14s}")
     for (s, k), truth in truths.items():
         name = names[(s, k)]
-        got = est_report.finger_scales[name]["scale"]
+        sid = str(est_d["session_id"][np.flatnonzero(est_d["session"] == name)[0]])
+        got = metadata(tmp / "scale_estimated.parquet", session=sid)["finger_scale"][sid]["scale"]
         med = []
         accepted = []
         for d in (builtin_d, true_d[s], est_d):
@@ -225,13 +239,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--quick", action="store_true", help="24 frames, one touch weight, clean finger sizes only")
-    ap.add_argument("--data", type=Path, help="a folder for the sessions and datasets (default: a temporary one)")
+    ap.add_argument("--data", type=Path, help="a folder for the sessions and datasets (default: a temporary one); "
+                                              "datasets already there are reused")
+    ap.add_argument("--only", choices=("touches", "size"), help="one of the two parts")
     args = ap.parse_args()
     n = 24 if args.quick else args.frames
     tmp = args.data or Path(tempfile.mkdtemp(prefix="bench_touch_scale_"))
     print(f"device {jax.devices()[0]}; data in {tmp}")
-    touches(tmp, n, (10.0,) if args.quick else (3.0, 10.0, 30.0))
-    finger_size(tmp, n, args.quick)
+    if args.only != "size":
+        touches(tmp, n, (10.0,) if args.quick else (3.0, 10.0, 30.0))
+    if args.only != "touches":
+        finger_size(tmp, n, args.quick)
 
 
 if __name__ == "__main__":
