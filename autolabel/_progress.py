@@ -27,7 +27,10 @@ LOGGER = "autolabel"
 
 
 def _in_notebook() -> bool:
-    return "ipykernel" in sys.modules
+    # Running in a Jupyter kernel, not merely having imported ipykernel (nbclient does).
+    ipython = sys.modules.get("IPython")
+    shell = ipython.get_ipython() if ipython is not None else None
+    return type(shell).__name__ == "ZMQInteractiveShell"
 
 
 def progress_bar(total: int | None, initial: int = 0, desc: str | None = None, unit: str = "frame",

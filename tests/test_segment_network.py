@@ -277,6 +277,19 @@ def test_training_is_deterministic(samples):
     assert any(not np.array_equal(x, y) for x, y in zip(_weights(a), _weights(c), strict=True))
 
 
+def test_the_initial_logits_follow_the_input(samples):
+    # He-normal convolutions keep the signal through the U-Net's depth; with equinox's
+    # default init the logits varied by ~0.001 and training on plain raw views stalled
+    # at the prior (held-out IoU 0.00 after 600 steps, 0.94 after 100 with this init).
+    from autolabel.segment._network import PRIOR_LOGIT, forward, resize_views
+
+    net = UNet(5, NetworkSettings().channels, key=jax.random.PRNGKey(0))
+    images = resize_views(np.stack([s.image for s in samples[:4]]), NetworkSettings().input_size)
+    logits = np.asarray(forward(net, images, np.tile(np.float32([[1, 0]]), (4, 1))))
+    assert logits.std() > 0.02
+    assert np.median(logits) == pytest.approx(PRIOR_LOGIT, abs=1.0)
+
+
 def test_training_beats_trivial_predictors_on_held_out_frames(trained, samples):
     model, report = trained
     train, hold = holdout_split(samples, SMALL.holdout, SMALL.holdout_run)

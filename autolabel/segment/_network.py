@@ -82,6 +82,18 @@ class NetworkSettings:
                                 f"and at least {2 * step}, got {self.input_size}")
 
 
+def _he_conv(c_in: int, c_out: int, key: jax.Array) -> eqx.nn.Conv2d:
+    """Make a 3 × 3 convolution initialised for a ReLU after it (He et al., 2015): ``N(0, 2 / fan_in)``, bias 0.
+
+    Equinox's default (uniform in ``±1/sqrt(fan_in)``) shrinks the signal about 2.4× per
+    convolution and ReLU: through this U-Net the logits then vary by ~0.1 % of the input's
+    contrast, and on views with a plain background training stalled at the prior.
+    """
+    conv = eqx.nn.Conv2d(c_in, c_out, 3, padding=1, key=key)
+    weight = jax.random.normal(key, conv.weight.shape) * jnp.sqrt(2.0 / (c_in * 9))
+    return eqx.tree_at(lambda c: (c.weight, c.bias), conv, (weight, jnp.zeros((c_out, 1, 1))))
+
+
 class _Block(eqx.Module):
     """Two 3 × 3 convolutions with ReLU: ``(c_in, h, w) -> (c_out, h, w)``."""
 
@@ -90,8 +102,8 @@ class _Block(eqx.Module):
 
     def __init__(self, c_in: int, c_out: int, *, key: jax.Array):
         k1, k2 = jax.random.split(key)
-        self.first = eqx.nn.Conv2d(c_in, c_out, 3, padding=1, key=k1)
-        self.second = eqx.nn.Conv2d(c_out, c_out, 3, padding=1, key=k2)
+        self.first = _he_conv(c_in, c_out, k1)
+        self.second = _he_conv(c_out, c_out, k2)
 
     def __call__(self, x: Float[Array, "c h w"]) -> Float[Array, "d h w"]:
         return jax.nn.relu(self.second(jax.nn.relu(self.first(x))))
@@ -104,7 +116,7 @@ class UNet(eqx.Module):
     ----------
     in_channels : 3 colour channels plus one per view.
     channels : :attr:`NetworkSettings.channels`.
-    key : PRNG key of the initial weights (equinox's default initialisation).
+    key : PRNG key of the initial weights (He-normal convolutions, :func:`_he_conv`).
     """
 
     down: tuple[_Block, ...]
