@@ -297,8 +297,6 @@ def test_segment_apply_and_label_refuse_a_file_that_is_no_model(session, tmp_pat
 
 
 def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
-    import types
-
     import jax
 
     from autolabel import cli, label
@@ -310,8 +308,7 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
 
     def fake_label_sessions(sessions, out, settings, **kw):
         seen.update(kw, sessions=sessions)
-        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0, touches=None,
-                                     scale_summary=lambda: "", failures={}, workers=1)
+        return label.LabelReport(Path(out), 0, 0, 0, 0.0)
 
     monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
     monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
@@ -325,8 +322,6 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
 
 
 def test_label_passes_the_touch_and_finger_scale_settings(session, tmp_path, monkeypatch, capsys):
-    import types
-
     from autolabel import cli, label
     from autolabel.touches import TouchSummary
 
@@ -334,9 +329,8 @@ def test_label_passes_the_touch_and_finger_scale_settings(session, tmp_path, mon
 
     def fake_label_sessions(sessions, out, settings, **kw):
         seen["settings"] = settings
-        return types.SimpleNamespace(out=out, frames=3, accepted=2, skipped_chunks=0, seconds=0.0,
-                                     touches=TouchSummary(3, 2, 1.5, 2.5, 0.1, 0.3), scale_summary=lambda: "scale line",
-                                     failures={}, workers=1)
+        return label.LabelReport(Path(out), 3, 2, 0, 0.0, touches=TouchSummary(3, 2, 1.5, 2.5, 0.1, 0.3),
+                                 finger_scales={"s01-1": {"scale": 1.1, "estimated": False}})
 
     monkeypatch.setattr(label, "label_sessions", fake_label_sessions)
     monkeypatch.setenv("AUTOLABEL_CACHE", _CACHE or str(tmp_path / "cache"))
@@ -345,7 +339,7 @@ def test_label_passes_the_touch_and_finger_scale_settings(session, tmp_path, mon
     s = seen["settings"]
     assert s.finger_scale.estimate and s.fit.loss.touch_per_mm2 == 0.5 and s.quality.max_touch_error_mm == 4.0
     out = capsys.readouterr().out
-    assert "touch error median 1.50 mm" in out and "scale line" in out
+    assert "touch error median 1.50 mm" in out and "finger scale: s01-1 1.100 (fixed)" in out
     assert cli.main(base + ["--finger-scale", "1.1"]) == 0
     s = seen["settings"]
     assert not s.finger_scale.estimate and s.finger_scale.scale == 1.1 and s.fit.loss.touch_per_mm2 == 0.0

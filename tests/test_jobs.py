@@ -12,6 +12,7 @@ import dataclasses
 import types
 import warnings
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ import pytest
 from autolabel import cli, synth
 from autolabel.config import parse_config
 from autolabel.datasets import load, metadata
-from autolabel.label import LabelJob, LabelSettings, RunSettings, label_sessions
+from autolabel.label import LabelJob, LabelReport, LabelSettings, RunSettings, label_sessions
 from autolabel.meshes import builtin
 from autolabel.parallel import ChunkStream, _pieces, label_chunks, plan_workers
 from autolabel.session import open_session
@@ -187,8 +188,7 @@ def test_cli_jobs_and_config_reach_the_run(sessions, tmp_path, monkeypatch, caps
 
     def fake_label_sessions(sessions, out, settings, **kw):
         seen.update(kw, settings=settings)
-        return types.SimpleNamespace(out=out, frames=0, accepted=0, skipped_chunks=0, seconds=0.0, touches=None,
-                                     scale_summary=lambda: "", failures={}, workers=2)
+        return LabelReport(Path(out), 0, 0, 0, 0.0, workers=2)
 
     from autolabel import label
 
