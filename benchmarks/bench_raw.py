@@ -27,6 +27,18 @@ seconds per frame of the whole labelling (preprocessing and segmentation include
     python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
                                    [--segmenters built-in,learned,self-trained] [--masks 50]
     python benchmarks/bench_raw.py --scenes photoreal --frames 24 --train-frames 24
+
+Measured (2-core CPU, 48 frames, 256 px). Built-in, all 16 sessions: flat IoU 0.96–0.97,
+100 % accepted, median 0.53–0.70 mm; flat-noisy 0.93–0.95, 78–87 %, 0.54–0.99 mm; desk
+index 0.76/0.83, 98 %, 0.47/0.56 mm; desk thumbs 11 %/60 %; cluttered refused (0 accepted,
+with the reason); 0 labels > 5 mm, 0 no-finger frames accepted. Right index and thumb
+(``--combos right-index,right-thumb``), learned on 50 in-domain masks (held-out IoU 0.84,
+291 s): mask IoU 0.51–0.95, 56–100 % accepted, median 1.08–3.60 mm, **29 labels > 5 mm
+accepted** (flat thumb 8, desk thumb 11, cluttered 10); after one self-training round
+(510 pseudo-masks, held-out IoU 0.90): IoU 0.56–0.955, 47–100 %, median 0.55–5.08 mm, 23
+labels > 5 mm (desk thumb 18, cluttered index 5); 0 no-finger frames accepted by either.
+The learned masks score the built-in's IoU on flat sessions but their labels are 2–4× as
+far off: a boundary bias shared by both views and neighbouring frames, which no check sees.
 """
 
 from __future__ import annotations
