@@ -199,11 +199,12 @@ def judged_rows(
     posed = np.asarray(mesh.vertices, np.float64) @ R_out[fitted].transpose(0, 2, 1) + t_out[fitted, None]
     contact[fitted] = contact_point(posed)
     touch_err, touch_height = touch_errors(contact, touch)
+    session_id = session_id or session_id_of(session)  # reads the session's files: once, not per row
     rows = []
     for i in range(len(preps))[own]:
         p = preps[i]
         base: dict[str, Any] = dict(
-            session=session.name, session_id=session_id or session_id_of(session), frame=p.stem, index=first + i,
+            session=session.name, session_id=session_id, frame=p.stem, index=first + i,
             hand=session.hand, digit=session.digit,
             label=p.label or session.digit, session_path=str(session.path), touch=touch[i])
         if p.reason:
