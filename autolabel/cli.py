@@ -81,7 +81,7 @@ def cmd_label(args) -> int:
         if args.tip_vertex is None:
             raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
-    segmenter = load_segmenter(args.segmenter) if args.segmenter else None
+    segmenter = load_segmenter(args.segmenter, refine_px=args.refine_px) if args.segmenter else None
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
         resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
@@ -142,7 +142,7 @@ def cmd_segment_apply(args) -> int:
 
     from .segment import load_segmenter, write_session_masks
 
-    model = load_segmenter(args.model)
+    model = load_segmenter(args.model, refine_px=args.refine_px)
     t0 = time.perf_counter()
     written = write_session_masks(model, args.session, force=args.force)
     seconds = time.perf_counter() - t0
@@ -150,6 +150,12 @@ def cmd_segment_apply(args) -> int:
     print(f"wrote {n} masks into {Path(args.session) / 'masks'} "
           f"({', '.join(f'{v} {k}' for v, k in written.items())}; {n / seconds:.1f} view images/s)")
     return 0
+
+
+def _add_refine_px(parser) -> None:
+    parser.add_argument("--refine-px", type=int, default=3, metavar="PX",
+                        help="how far the model's mask outlines may move onto the view's edges "
+                             "(autolabel.segment.refine_boundary; 0: off; default 3)")
 
 
 def cmd_segment_self_train(args) -> int:
@@ -328,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--segmenter", metavar="MODEL",
                    help="segmenter model file (autolabel segment train) for the sessions without masks/; "
                         "a session with masks/ or masks.npz keeps its own masks")
+    _add_refine_px(s)
     s.add_argument("--session-id", action="append", metavar="ID",
                    help="the session's id in the dataset, once per session in order (default: the folder name and "
                         "a hash of rig.json, session.json and the frames)")
@@ -366,6 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("model", help="model file from 'autolabel segment train'")
     t.add_argument("session", help="session folder")
     t.add_argument("--force", action="store_true", help="overwrite existing masks")
+    _add_refine_px(t)
     t.set_defaults(func=cmd_segment_apply)
     t = seg.add_parser("self-train", help="train a segmenter on the sessions' own good labels (no masks needed)",
                        description="Each round labels the sessions (with the built-in segmenter, or --segmenter, "

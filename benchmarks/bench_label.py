@@ -11,7 +11,7 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 (``LabelReport.stage_seconds``), on the long session after a warm-up on the short one:
 ms per frame in each stage.
 
-    python benchmarks/bench_label.py [--short 30] [--long 330] [--baseline DIR]
+    python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1]
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ from autolabel.label import LabelSettings, RunSettings, label_sessions
 TARGET_FPS = 50.0
 
 
-def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, lanes: int) -> float:
+def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, lanes: int,
+                jobs: int | None = None) -> float:
     """Wall-clock seconds of one ``autolabel label`` subprocess (its output removed first)."""
     shutil.rmtree(out, ignore_errors=True)
     env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), "AUTOLABEL_CACHE": str(cache)}
@@ -42,6 +43,8 @@ def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, l
     cmd = [sys.executable, "-m", "autolabel.cli", "label", str(session), "--out", str(out), "--quiet"]
     if lanes != 1:
         cmd += ["--lanes", str(lanes)]
+    if jobs is not None:
+        cmd += ["--jobs", str(jobs)]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
@@ -51,21 +54,32 @@ def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, l
 
 
 def marginal(short: Path, long: Path, n_short: int, n_long: int, tmp: Path, pythonpath: str | None,
-             lanes: int = 1) -> tuple[float, float, float]:
+             lanes: int = 1, jobs: int | None = None) -> tuple[float, float, float]:
     cache = tmp / f"cache-{abs(hash(pythonpath))}"
-    cli_seconds(short, tmp / "warm.parquet", pythonpath, cache, lanes)  # compile once, into the cache
-    t_short = cli_seconds(short, tmp / "short.parquet", pythonpath, cache, lanes)
-    t_long = cli_seconds(long, tmp / "long.parquet", pythonpath, cache, lanes)
+    cli_seconds(short, tmp / "warm.parquet", pythonpath, cache, lanes, jobs)  # compile once, into the cache
+    t_short = cli_seconds(short, tmp / "short.parquet", pythonpath, cache, lanes, jobs)
+    t_long = cli_seconds(long, tmp / "long.parquet", pythonpath, cache, lanes, jobs)
     return (n_long - n_short) / (t_long - t_short), t_short, t_long
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--short", type=int, default=30, help="frames of the short session")
+    ap.add_argument("--short", type=int, default=64, help="frames of the short session")
     ap.add_argument("--long", type=int, default=330, help="frames of the long session")
     ap.add_argument("--baseline", type=Path, help="another checkout whose CLI is timed too")
     ap.add_argument("--lanes", type=int, default=1)
+    ap.add_argument("--jobs", default="default,1",
+                    help="comma-separated --jobs values this checkout's CLI is timed with (default: its own default)")
     args = ap.parse_args(argv)
+    jobs = [None if j == "default" else int(j) for j in args.jobs.split(",")]
+    # A session is split between workers only in pieces of at least this many frames; a short session
+    # with fewer workers than the long one would put the extra workers' start-up into the difference.
+    split = 2 * LabelSettings().fit.tracking.restart_every
+    workers = max(j or len(os.sched_getaffinity(0)) for j in jobs)
+    if args.short < workers * split:
+        print(f"note: --short {args.short} keeps fewer than {workers} workers busy (pieces of at least {split} "
+              f"frames): the marginal rates of more workers then include their start-up; use --short "
+              f"{workers * split} or more")
     tmp = Path(tempfile.mkdtemp(prefix="bench_label_"))
     t0 = time.perf_counter()
     short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1).path
@@ -73,17 +87,18 @@ def main(argv=None) -> int:
     print(f"jax {jax.__version__} on {jax.devices()[0]}; sessions of {args.short} and {args.long} frames "
           f"(views + masks) made in {time.perf_counter() - t0:.0f} s")
 
-    rows = [("this checkout", None)]
+    rows = [(f"this checkout, --jobs {j or 'default'}", None, j) for j in jobs]
     if args.baseline:
-        rows.insert(0, (f"baseline {args.baseline}", str(args.baseline.resolve())))
+        rows.insert(0, (f"baseline {args.baseline}", str(args.baseline.resolve()), None))
     rates = {}
-    for name, path in rows:
-        fps, ts, tl = marginal(short, long, args.short, args.long, tmp, path, args.lanes)
+    for name, path, j in rows:
+        fps, ts, tl = marginal(short, long, args.short, args.long, tmp, path, args.lanes, j)
         rates[name] = fps
         print(f"{name:40s} marginal {fps:6.2f} frames/s  (short {ts:6.1f} s, long {tl:6.1f} s, end to end)")
     if args.baseline:
-        base, new = rates[rows[0][0]], rates["this checkout"]
-        print(f"speed-up {new / base:.2f}×")
+        base = rates[rows[0][0]]
+        for name, _, _ in rows[1:]:
+            print(f"{name}: speed-up {rates[name] / base:.2f}× over the baseline")
 
     label_sessions([short], tmp / "api-warm.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))
     rep = label_sessions([long], tmp / "api.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))
@@ -94,7 +109,7 @@ def main(argv=None) -> int:
         total += seconds
         print(f"  {stage:10s} {1e3 * seconds / n:8.2f} ms/frame  {100 * seconds / rep.seconds:5.1f} %")
     print(f"  {'(other)':10s} {1e3 * (rep.seconds - total) / n:8.2f} ms/frame")
-    fps = rates["this checkout"]
+    fps = max(rates[name] for name, path, _ in rows if path is None)
     verdict = "met" if fps >= TARGET_FPS else "NOT met"
     print(f"\nend to end {fps:.1f} frames/s against a target of {TARGET_FPS:.0f}: {verdict}")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -32,13 +32,18 @@ Measured (2-core CPU, 48 frames, 256 px). Built-in, all 16 sessions: flat IoU 0.
 100 % accepted, median 0.53–0.70 mm; flat-noisy 0.93–0.95, 78–87 %, 0.54–0.99 mm; desk
 index 0.76/0.83, 98 %, 0.47/0.56 mm; desk thumbs 11 %/60 %; cluttered refused (0 accepted,
 with the reason); 0 labels > 5 mm, 0 no-finger frames accepted. Right index and thumb
-(``--combos right-index,right-thumb``), learned on 50 in-domain masks (held-out IoU 0.84,
-291 s): mask IoU 0.51–0.95, 56–100 % accepted, median 1.08–3.60 mm, **29 labels > 5 mm
-accepted** (flat thumb 8, desk thumb 11, cluttered 10); after one self-training round
-(510 pseudo-masks, held-out IoU 0.90): IoU 0.56–0.955, 47–100 %, median 0.55–5.08 mm, 23
-labels > 5 mm (desk thumb 18, cluttered index 5); 0 no-finger frames accepted by either.
-The learned masks score the built-in's IoU on flat sessions but their labels are 2–4× as
-far off: a boundary bias shared by both views and neighbouring frames, which no check sees.
+(``--combos right-index,right-thumb``), learned on 50 in-domain masks (held-out IoU 0.85,
+267 s), its outlines refined (``NetworkSegmenter.refine_px`` 3): mask IoU 0.54–0.98, 50–100 %
+accepted, median 0.32–1.11 mm on flat, flat-noisy and desk index (2.44 desk thumb, 4.03 and
+1.28 cluttered), **17 labels > 5 mm accepted** (desk thumb 9, cluttered 8); without the
+refinement the same model gave median 1.08–3.60 mm and 29 labels > 5 mm. After one
+self-training round (508 pseudo-masks, held-out IoU 0.92, 390 s): IoU 0.57–0.98, 60–100 %,
+median 0.37–1.69 mm, 18 labels > 5 mm (desk thumb 14, cluttered 4); 0 no-finger frames
+accepted by either. The desk thumb's bad labels are a tip problem, not a mask one: its rear
+view sees the thumb end-on, the 2D tip lands 7–9 px off on the pad, the two views' axes are
+too close to coplanar for the vertex correction, and the fit follows the tip consistently in
+both views and in time, which no check sees. ``--keep DIR`` keeps the sessions, datasets and
+models for a look.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ from autolabel.datasets import load
 from autolabel.errors import SessionError
 from autolabel.io import write_png
 from autolabel.label import LabelSettings, label_sessions
-from autolabel.segment import Sample, TrainSettings, load_samples, train_segmenter
+from autolabel.segment import Sample, TrainSettings, load_samples, save_segmenter, train_segmenter
 from autolabel.selftrain import SelfTrainSettings, self_train
 from autolabel.session import MaskSource, open_session
 
@@ -177,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256, help="view size in px")
     ap.add_argument("--spp", type=int, default=16, help="photoreal samples per pixel")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=Path, help="keep the sessions, datasets and models in this folder (default: "
+                    "a temporary folder, removed)")
     args = ap.parse_args(argv)
     combos = [tuple(c.split("-")) for c in args.combos.split(",")]
     chosen = [k for k in scenes() if k in args.scenes.split(",")]
@@ -184,7 +191,8 @@ def main(argv=None) -> int:
     wanted = args.segmenters.split(",")
     if unknown := set(wanted) - set(SEGMENTERS):
         ap.error(f"unknown segmenters {sorted(unknown)}; choose from {SEGMENTERS}")
-    tmp = Path(tempfile.mkdtemp(prefix="bench_raw_"))
+    tmp = args.keep or Path(tempfile.mkdtemp(prefix="bench_raw_"))
+    tmp.mkdir(parents=True, exist_ok=True)
     print(f"jax {jax.__version__} on {jax.devices()[0]}; {args.frames} frames a session, views {args.size} px; "
           f"bad = more than {BAD_MM} mm")
     t0 = time.perf_counter()
@@ -196,6 +204,8 @@ def main(argv=None) -> int:
         train = dataclasses.replace(TrainSettings(), steps=args.steps)
         samples = training_samples(args.masks, trained_on, args.train_frames, args.size, tmp / "train", args.spp)
         model, report = train_segmenter(samples, train, seed=args.seed)
+        if args.keep:
+            save_segmenter(model, tmp / "learned.model")
         print(f"\nU-Net {train.network} trained on {len(samples)} true masks of "
               f"{4 * len(trained_on)} other sessions ({', '.join(trained_on)}): "
               f"{report.seconds:.0f} s, held-out IoU {report.holdout_iou:.3f}")
@@ -209,11 +219,14 @@ def main(argv=None) -> int:
             except SessionError as e:
                 print(f"\nself-training: {e}")
                 return 1
+            if args.keep:
+                save_segmenter(tuned, tmp / "selftrained.model")
             r = rounds[0]
             print(f"\nself-training round: {r.accepted} of {r.frames} frames accepted with the learned model, "
                   f"{r.samples} pseudo-masks, held-out IoU {r.holdout_iou:.3f}, {time.perf_counter() - t1:.0f} s")
             print_rows("after one round of self-training", _pass(truths, tmp / "selftrained.parquet", tuned))
-    shutil.rmtree(tmp, ignore_errors=True)
+    if not args.keep:
+        shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 

@@ -315,8 +315,11 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--segmenter", str(path),
                      "--quiet"]) == 0
     seg = seen["segmenter"]
-    assert isinstance(seg, NetworkSegmenter) and seg.views == ("rear", "top")
+    assert isinstance(seg, NetworkSegmenter) and seg.views == ("rear", "top") and seg.refine_px == 3
     assert seg(np.zeros((1, 256, 256, 3), np.uint8), "top").shape == (1, 256, 256)
+    assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--segmenter", str(path),
+                     "--refine-px", "0", "--quiet"]) == 0
+    assert seen["segmenter"].refine_px == 0
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]) == 0
     assert seen["segmenter"] is None
 

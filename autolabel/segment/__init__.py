@@ -10,7 +10,8 @@ The paper segments the distal phalanx with a fine-tuned BASNet. Here any segment
 - **Learned**: :class:`NetworkSegmenter`, a small U-Net in equinox that
   :func:`train_segmenter` fits on a few hundred masks (:func:`load_samples` reads them from
   session folders), with augmentation for what changes in a capture (screen content, skin
-  tone, light, noise, compression); :func:`save_segmenter` / :func:`load_segmenter` keep it
+  tone, light, noise, compression), its outline snapped to the full-resolution view by
+  :func:`refine_boundary`; :func:`save_segmenter` / :func:`load_segmenter` keep it
   in one versioned ``.npz`` file (:data:`MODEL_FORMAT`); :func:`write_session_masks` writes
   a session's ``masks/`` with it.
 - **Built-in**: :class:`BackgroundSkinSegmenter`, a per-pixel background model fitted on
@@ -22,7 +23,8 @@ phalanx around the detected tip. Masks are ``bool`` arrays ``(H, W)``; sizes ``(
 
 One concept per private module: ``_masks`` (external masks, mask checks), ``_background``
 (the built-in background/skin segmenter), ``_network`` (the U-Net, its segmenter and model
-file), ``_train`` (training data, augmentation, loss, optimiser).
+file), ``_train`` (training data, augmentation, loss, optimiser), ``_refine`` (a mask's boundary
+snapped to the image).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from ._network import (
     save_segmenter,
     write_session_masks,
 )
+from ._refine import refine_boundary
 from ._train import (
     AugmentSettings,
     Sample,
@@ -65,7 +68,7 @@ __all__ = [
     "MASKS_DIR", "MASKS_NPZ", "MODEL_FORMAT", "AugmentSettings", "BackgroundModel", "BackgroundSkinSegmenter",
     "MaskQuality", "MaskWarning", "NetworkSegmenter", "NetworkSettings", "Sample", "Segmenter", "TrainReport",
     "TrainSettings", "UNet", "augment", "check_mask", "choose_background_frames", "fit_background", "is_no_finger",
-    "load_masks", "load_samples", "load_segmenter", "mask_iou", "read_model_header", "run_segmenter",
+    "load_masks", "load_samples", "load_segmenter", "mask_iou", "read_model_header", "refine_boundary", "run_segmenter",
     "save_segmenter", "segmentation_loss", "skin_likelihood", "train_segmenter", "write_session_masks",
 ]
 

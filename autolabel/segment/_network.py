@@ -11,7 +11,8 @@ Input: a view image ``(H, W, 3)`` ``uint8`` RGB resized to ``input_size²`` with
 plus one constant one-hot channel per view the model knows: one set of weights serves both
 mirrors and can still learn what differs between them (background, scale, lighting).
 Output: logits ``(input_size, input_size)``, upsampled bilinearly to ``(H, W)``; finger
-where the probability exceeds 0.5.
+where the probability exceeds 0.5, its boundary then snapped to the full-resolution view
+(:func:`~autolabel.segment.refine_boundary`, ``NetworkSegmenter.refine_px``).
 
 A model file (:func:`save_segmenter`, format :data:`MODEL_FORMAT`) is one ``.npz`` that
 plain NumPy reads without pickle: ``header``, a JSON text (format, architecture, views,
@@ -44,6 +45,7 @@ from ..errors import ModelError, SessionError, SettingsError
 from ..io import atomic_write_bytes, list_images, read_rgb_stack, write_png
 from ..settings import from_dict, to_dict
 from ._masks import MASKS_DIR, MASKS_NPZ
+from ._refine import refine_boundary
 
 __all__ = [
     "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "load_segmenter",
@@ -190,7 +192,8 @@ class NetworkSegmenter:
     """A trained :class:`UNet` as a :class:`~autolabel.segment.Segmenter`.
 
     ``segmenter(views (N, H, W, 3) uint8, view) -> (N, H, W) bool``: the probability
-    thresholded at 0.5, nothing more (which region is the finger is the pipeline's call).
+    thresholded at 0.5, its boundary moved by at most ``refine_px`` onto the view's own edge
+    (:func:`~autolabel.segment.refine_boundary`); which region is the finger is the pipeline's call.
     Inference is jitted on batches of ``batch`` frames (the last one padded), so a session
     compiles once per view size.
 
@@ -202,6 +205,10 @@ class NetworkSegmenter:
     training : the record of how it was trained (JSON types; the model file's
         ``training``): settings, seed, numbers of masks, sessions, hold-out IoU.
     batch : frames per compiled inference call.
+    refine_px : how far the boundary may move to the view's edges (px at the view's size; 0: the
+        thresholded probability as it is). The default 3 took the labels of raw synthetic
+        sessions from 1.25–3.2 mm to 0.3–1.2 mm median on flat and desk scenes
+        (``benchmarks/bench_raw.py``).
     """
 
     net: UNet
@@ -209,6 +216,7 @@ class NetworkSegmenter:
     views: tuple[str, ...]
     training: Mapping[str, Any] = field(default_factory=dict)
     batch: int = 8
+    refine_px: int = 3
 
     def view_code(self, view: str, n: int) -> np.ndarray:
         """``(n, V)`` one-hot rows of ``view``; :class:`~autolabel.errors.ModelError` for a view it does not know."""
@@ -244,8 +252,9 @@ class NetworkSegmenter:
         return out
 
     def __call__(self, views: np.ndarray, view: str) -> np.ndarray:
-        """``(N, H, W)`` bool masks of ``(N, H, W, 3)`` uint8 views: probability > 0.5."""
-        return self.probabilities(views, view) > 0.5
+        """``(N, H, W)`` bool masks of ``(N, H, W, 3)`` uint8 views: probability > 0.5, boundary refined."""
+        masks = self.probabilities(views, view) > 0.5
+        return np.stack([refine_boundary(image, m, self.refine_px) for image, m in zip(views, masks, strict=True)])
 
 
 # ----------------------------------------------------------------------------- model files
@@ -348,13 +357,14 @@ def _check_format(path: Path, header: dict) -> None:
                          f"{MODEL_FORMAT!r})")
 
 
-def load_segmenter(path: str | os.PathLike, batch: int = 8) -> NetworkSegmenter:
+def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3) -> NetworkSegmenter:
     """Read a model file written by :func:`save_segmenter`.
 
     Parameters
     ----------
     path : the model file.
     batch : frames per compiled inference call (:attr:`NetworkSegmenter.batch`).
+    refine_px : :attr:`NetworkSegmenter.refine_px`.
 
     Returns
     -------
@@ -395,7 +405,7 @@ def load_segmenter(path: str | os.PathLike, batch: int = 8) -> NetworkSegmenter:
     want = header.get("weights", {}).get("sha256") if isinstance(header.get("weights"), dict) else None
     if want != weights_sha256(net):
         raise ModelError(f"{path}: the weights do not match the header's SHA-256 (corrupt or edited file)")
-    return NetworkSegmenter(net, settings, tuple(views), training, batch)
+    return NetworkSegmenter(net, settings, tuple(views), training, batch, refine_px)
 
 
 # ----------------------------------------------------------------------------- sessions
