@@ -12,6 +12,13 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 ms per frame in each stage.
 
     python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1]
+
+Measured (2026-12-16, 2-core CPU, ``--short 64 --long 256``): 7.58 frames/s marginal with the
+CLI's default (two workers, the session split between them), 4.41 with ``--jobs 1``; in this
+process, one worker, 5.4 frames/s: fit 132 ms a frame (71 %), tips 31, targets 9, measure 7,
+masks 5, write 1.5. (With a 16-frame short session, which one worker labels alone, the
+default had looked slower than ``--jobs 1``, 3.8 against 5.1: the second worker's start-up
+was in the difference.)
 """
 
 from __future__ import annotations

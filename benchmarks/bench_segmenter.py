@@ -8,7 +8,8 @@ with a finger; then the same test frames with *new* screen content drawn behind 
 (circles, lines and text, unlike the rectangles the augmentation pastes), as when the phone
 shows a changing app. For each number of training masks (spread evenly over the pool, no
 hold-out): the training time, the mean and 10th-percentile IoU, and the IoU after keeping
-the largest region (what the tip detector does). The built-in background/skin segmenter,
+the largest region (what the tip detector does), with the outline refined on the view
+(the default, ``NetworkSegmenter.refine_px``) and as the network predicts it. The built-in background/skin segmenter,
 fitted on each test session's no-finger frames, is the reference. Inference speed is per
 view image, at the segmenter's batch size.
 
@@ -145,18 +146,20 @@ def main() -> None:
         samples = load_samples(pool, max_masks=k)
         model, report = train_segmenter(samples, settings, seed=0)
         print(row(f"U-Net, {len(samples)} masks", f"{report.seconds:.0f}", score(model, sets)), flush=True)
+        print(row("  outline unrefined", "", score(dataclasses.replace(model, refine_px=0), sets)), flush=True)
     assert model is not None
     groups = sets["test"]
     n = sum(len(images) for _, images, _ in groups)
-    for batch in (1, model.batch, 32):
-        seg = dataclasses.replace(model, batch=batch)
+    for batch, refine in ((1, model.refine_px), (model.batch, model.refine_px), (32, model.refine_px),
+                          (model.batch, 0)):
+        seg = dataclasses.replace(model, batch=batch, refine_px=refine)
         for view in VIEWS:
             seg(groups[0][1][:batch], view)                  # compile
         t0 = time.perf_counter()
         for view, images, _ in groups:
             seg(images, view)
         fps = n / (time.perf_counter() - t0)
-        print(f"inference, batch {batch:>2}: {fps:6.1f} view images/s ({n} images of 256 x 256)")
+        print(f"inference, batch {batch:>2}, refine_px {refine}: {fps:6.1f} view images/s ({n} images of 256 x 256)")
 
 
 if __name__ == "__main__":
