@@ -162,6 +162,34 @@ def test_inspect_dataset_writes_the_page(dataset, tmp_path):
         assert np.all(sheet == colour, axis=2).sum() > 50, colour
 
 
+def test_sessions_sharing_a_name_are_kept_apart(tmp_path):
+    """``day1/s1`` and ``day2/s1`` in one dataset: two sessions in the report, not one of twice the rows."""
+    rig, mesh = synth.paper_rig(), builtin("index")
+    meta = {"settings": LabelSettings().to_json(), "mesh": {"index": mesh_metadata(mesh)}, "version": "test"}
+    out = tmp_path / "two.parquet"
+    truths = {}
+    with DatasetWriter(out, meta) as w:
+        for day, seed in (("day1", 3), ("day2", 4)):
+            truth = synth.make_session(tmp_path / day / "s1", "right", "index", "tap", 3, seed=seed)
+            sid = f"s1-{day}"
+            truths[sid] = truth
+            rows = [make_row(session="s1", session_id=sid, frame=stem, index=i, hand="right", digit="index",
+                             session_path=str(truth.path), rotation=truth.rotation[i],
+                             translation=truth.translation[i], tip=truth.tip[i], accepted=True, loss=float(i))
+                    for i, stem in enumerate(truth.stems)]
+            w.write_chunk(sid, 0, rows, metadata={"rig": rig.to_json()})
+    fits = load_fits(out)
+    assert sorted(set(fits.arrays["session"].tolist())) == ["s1-day1", "s1-day2"]
+    for sid, truth in truths.items():  # each id's rows are its own session's
+        rows = fits.arrays["session"] == sid
+        np.testing.assert_allclose(fits.arrays["tip"][rows], truth.tip, atol=1e-6)
+    assert len(load_fits(out, session="s1").arrays["frame"]) == 6  # the name selects both
+    assert len(load_fits(out, session="s1-day2").arrays["frame"]) == 3
+    page = inspect_dataset(out, tmp_path / "report")
+    links = re.findall(r"src='([^']+)'", page.read_text())
+    assert "timeline_s1-day1.png" in links and "timeline_s1-day2.png" in links
+
+
 def test_frames_argument_and_the_figure(dataset, tmp_path):
     path, truth = dataset
     page = inspect_dataset(path, tmp_path / "sel", frames=[("s1", "000002"), "000003"])

@@ -29,8 +29,8 @@ from ..rig import PhoneGeometry, Rig, load_rig, rig_from_json
 from ._overlay import ViewLayers, _finite, crop_box, draw_layers
 
 __all__ = [
-    "Fits", "dataset_mesh", "fitted_rows", "fitted_silhouette", "frame_layers", "frame_overlays", "load_fits",
-    "row_caption", "select_frames", "worst_frames",
+    "Fits", "dataset_mesh", "distinct_sessions", "fitted_rows", "fitted_silhouette", "frame_layers", "frame_overlays",
+    "load_fits", "row_caption", "select_frames", "worst_frames",
 ]
 
 
@@ -199,6 +199,30 @@ def dataset_mesh(mesh_meta: Mapping | None, digit: str) -> tuple[Mesh | None, st
     return m, ""
 
 
+def distinct_sessions(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Return the ``session`` column with each name that several session ids share replaced by the ids.
+
+    Parameters
+    ----------
+    arrays : a dataset's columns (:func:`autolabel.datasets.load`); ``session_id`` optional.
+
+    Returns
+    -------
+    ``(N,)`` one distinct value per session: its name where that is unique, else its id.
+    """
+    names = np.asarray(arrays["session"])
+    ids = arrays.get("session_id")
+    if ids is None:
+        return names
+    ids = np.asarray(ids)
+    out = names.astype(object)
+    for name in dict.fromkeys(names.tolist()):
+        rows = names == name
+        if len(set(ids[rows].tolist())) > 1:
+            out[rows] = ids[rows]
+    return out.astype(str)
+
+
 def load_fits(dataset, mesh: Mesh | Mapping[str, Mesh] | None = None, session: str | None = None) -> Fits:
     """Read a labelled dataset for inspection.
 
@@ -210,21 +234,24 @@ def load_fits(dataset, mesh: Mesh | Mapping[str, Mesh] | None = None, session: s
         The mesh the poses refer to (or ``{digit: Mesh}``); default: rebuilt from the
         metadata (:func:`dataset_mesh`).
     session : str, optional
-        Keep only this session's rows.
+        Keep only this session's rows: a session name (every session of that name) or id.
 
     Returns
     -------
     Fits
-        The rows, metadata and meshes; rigs are read when first asked for.
+        The rows, metadata and meshes; rigs are read when first asked for. Sessions that
+        share a folder name (``day1/s01`` and ``day2/s01``) are kept apart: their rows'
+        ``session`` is their session id, which the report groups and titles by.
     """
     path = Path(dataset)
     arrays = load(path)
     if session is not None:
-        keep = arrays["session"] == session
+        keep = (arrays["session"] == session) | (arrays.get("session_id", arrays["session"]) == session)
         if not keep.any():
             raise DatasetError(f"{path}: no rows of session {session!r} "
                                f"(sessions: {sorted(set(arrays['session'].tolist()))})")
         arrays = {k: v[keep] for k, v in arrays.items()}
+    arrays["session"] = distinct_sessions(arrays)
     meta = metadata(path)
     meshes, notes = {}, []
     for d in sorted({str(d) for d in arrays.get("digit", ())}):

@@ -56,7 +56,9 @@ def _rows_table(arrays: Mapping[str, np.ndarray], rows: Sequence[int]) -> str:
 
 
 def _median(values: np.ndarray) -> str:
-    return _fmt(np.nanmedian(values) if len(values) else np.nan)
+    values = np.asarray(values, float)
+    finite = values[np.isfinite(values)]
+    return _fmt(np.median(finite) if len(finite) else np.nan)
 
 
 def _summary_table(arrays: Mapping[str, np.ndarray], sessions: Sequence[str]) -> str:
