@@ -257,6 +257,28 @@ def bar(h=40, w=60, rows=(15, 25), cols=(5, 50)):
     return m
 
 
+@pytest.mark.parametrize("shift", [(37, 21), (-40, -30)])
+def test_detection_moves_with_the_finger(sessions, shift):
+    """A finger moved in the view (away from its borders) gives the same tip, moved.
+
+    The detector works on the mask's neighbourhood; where that sits in the view changes nothing.
+    """
+    path = sessions["right", "index", True]["path"]
+    du, dv = shift
+    for v in VIEWS:
+        for stem in ("000003", "000007"):
+            mask = cv2.imread(str(path / "masks" / v / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            canvas = np.zeros((mask.shape[0] + 100, mask.shape[1] + 100), bool)
+            canvas[50:-50, 50:-50] = mask
+            moved = np.roll(canvas, (dv, du), axis=(0, 1))
+            a = tips.detect_tip(canvas, v, "right", "index", theta_px=40.0)
+            b = tips.detect_tip(moved, v, "right", "index", theta_px=40.0)
+            assert a.ok and b.ok
+            np.testing.assert_allclose(b.tip_uv, a.tip_uv + (du, dv), atol=1e-6)
+            np.testing.assert_array_equal(b.refined, np.roll(a.refined, (dv, du), axis=(0, 1)))
+            np.testing.assert_allclose(b.candidates, a.candidates + (du, dv), atol=1e-6)
+
+
 def test_empty_and_tiny_masks_give_reasons():
     r = tips.detect_tip(np.zeros((50, 50), bool), "rear", "left", "thumb")
     assert r.tip_uv is None and r.reason == "no finger" and not r.refined.any()

@@ -154,6 +154,19 @@ def _pick(cands: np.ndarray, d: np.ndarray, shape: tuple[int, int], border_px: f
     return pool[np.argmax(pool @ d)]
 
 
+#: Background kept around the mask's bounding box: the 3 × 3 morphology and the sampled curves' steps
+#: beyond the contour stay inside it.
+_CROP_MARGIN_PX = 8
+
+
+def _crop_box(mask: np.ndarray, margin: int) -> tuple[tuple[slice, slice], np.ndarray]:
+    """Return the slices of ``mask``'s bounding box grown by ``margin`` (within the view), and its origin ``(u, v)``."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    v0, v1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, mask.shape[0])
+    u0, u1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, mask.shape[1])
+    return (slice(v0, v1), slice(u0, u1)), np.array([u0, v0], np.float64)
+
+
 def _crossings(m: np.ndarray, settings: TipSettings, along=None) -> tuple[np.ndarray, str]:
     """Crossings ``(k, 2)`` with the contour of the curve fitted to ``m``, and the curve's ``along``.
 
@@ -253,11 +266,21 @@ def detect_tip(
     d = direction_vector(direction)
     if not arr.any():
         return TipResult(None, empty, reason="no finger")
-    m, warnings = clean_mask(arr, settings.max_hole_px, settings.warn_fraction, hint_uv)
+    # Work on the mask's bounding box with a margin of background: every step is local to the
+    # mask's pixels, so this changes nothing but the cost (a tenth of a 256² view's pixels).
+    window, offset = _crop_box(arr, _CROP_MARGIN_PX)
+
+    def full(part: np.ndarray) -> np.ndarray:
+        out = np.zeros(arr.shape, bool)
+        out[window] = part
+        return out
+
+    hint = None if hint_uv is None else np.asarray(hint_uv, float) - offset
+    m, warnings = clean_mask(arr[window], settings.max_hole_px, settings.warn_fraction, hint)
     area = int(m.sum())
     if area < settings.min_area_px:
         return TipResult(None, empty, reason=f"mask too small ({area} px < {settings.min_area_px})",
-                         warnings=warnings, mask=m)
+                         warnings=warnings, mask=full(m))
 
     theta = settings.theta_for(view)
     if theta is None:
@@ -265,7 +288,7 @@ def detect_tip(
 
     def radius(at: np.ndarray) -> float | str:
         try:
-            return float(theta(at)) if callable(theta) else float(theta)
+            return float(theta(at + offset)) if callable(theta) else float(theta)
         except Exception as e:  # a caller's θ function must not take the frame down
             return f"theta function failed: {e!r}"
 
@@ -274,7 +297,7 @@ def detect_tip(
         r0 = radius(np.argwhere(m).mean(0)[::-1])
         if not isinstance(r0, str) and np.isfinite(r0) and r0 > 0:
             half_width = settings.rim_radius_factor / settings.theta_factor * r0
-            m, cut = without_broad_parts(m, settings.max_width_factor * half_width, settings.min_area_px, hint_uv)
+            m, cut = without_broad_parts(m, settings.max_width_factor * half_width, settings.min_area_px, hint)
             if cut:
                 warnings += (f"cut away {cut} px of parts wider than a finger (a palm, a fist)",)
 
@@ -286,8 +309,9 @@ def detect_tip(
             cands = cands2
             warnings += ("the curve of the bounding box's orientation crossed the contour < 2 times",)
     if len(cands) < 2:
-        return TipResult(None, empty, reason="tip not found", warnings=warnings, candidates=cands, mask=m)
-    tip = _pick(cands, d, m.shape, settings.border_px)
+        return TipResult(None, empty, reason="tip not found", warnings=warnings, candidates=cands + offset,
+                         mask=full(m))
+    tip = _pick(cands + offset, d, arr.shape, settings.border_px) - offset  # the view's border, not the box's
     r = radius(tip)
     for _ in range(settings.local_refits):
         if isinstance(r, str) or not (np.isfinite(r) and r > 0):
@@ -303,10 +327,10 @@ def detect_tip(
             break
     if isinstance(r, str) or not (np.isfinite(r) and r > 0):
         return TipResult(None, empty, reason=r if isinstance(r, str) else f"bad theta {r!r}",
-                         warnings=warnings, candidates=cands, mask=m)
+                         warnings=warnings, candidates=cands + offset, mask=full(m))
     refined = disc_cut(m, tip, r)
-    return TipResult(np.asarray(tip, np.float64), refined, float(r), "", warnings, _axis_toward(refined, tip),
-                     np.asarray(cands), m)
+    return TipResult(np.asarray(tip + offset, np.float64), full(refined), float(r), "", warnings,
+                     _axis_toward(refined, tip), np.asarray(cands) + offset, full(m))
 
 
 def detect_tips(
