@@ -108,7 +108,8 @@ def prepare_frame(
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
         if images is not None and v in images and r.refined.any():
-            prep.skin[j] = float(skin_likelihood(images[v])[r.refined].mean())
+            # Per pixel: the refined pixels alone, as one row of an image.
+            prep.skin[j] = float(skin_likelihood(np.ascontiguousarray(images[v][r.refined][None])).mean())
     _, gap = triangulate([rig[v] for v in VIEWS], prep.tips)
     prep.ray_gap_mm = gap
     return prep
