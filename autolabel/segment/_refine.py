@@ -9,6 +9,13 @@ pixels more than ``radius`` outside are background, and GrabCut decides the band
 colour models of the two (fitted on a crop around the mask) and a contrast-sensitive
 smoothness term. The band bounds what it can change, so clutter far from the finger cannot
 leak in.
+
+It is biased inward by about a pixel: given the true mask, it drops 1.3–1.5 % of its pixels
+on raw synthetic sessions (flat and desk scenes) and 2.6 % on :func:`autolabel.synth.make_session`'s
+views, and adds almost none, because the rim of a finger is shaded darker and looks more
+like the background than like the lit skin. On raw sessions the labels are still 2–4× closer
+with it than without; on ``benchmarks/bench_segmenter.py``'s views the mask IoU is 0.01–0.02
+lower with it.
 """
 
 from __future__ import annotations
