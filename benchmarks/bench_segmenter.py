@@ -14,6 +14,25 @@ fitted on each test session's no-finger frames, is the reference. Inference spee
 view image, at the segmenter's batch size.
 
 Run: ``python benchmarks/bench_segmenter.py [--masks 25,50,100,350] [--steps N] [--out DIR]``.
+
+Measured (2026-12-16, 2-core CPU, 600 steps of 16, pool of 376 masks; mean / p10 IoU on the
+test sessions, then with new screen content):
+
+=================  =======  ===========  =================  =====================
+segmenter          train s  test         test, new screen   outline unrefined
+=================  =======  ===========  =================  =====================
+background/skin    –        0.964/0.951  0.510/0.000        –
+U-Net, 25 masks    294      0.946/0.916  0.942/0.915        0.957/0.940, 0.948
+U-Net, 50 masks    242      0.943/0.912  0.940/0.908        0.960/0.944, 0.951
+U-Net, 100 masks   272      0.944/0.912  0.940/0.910        0.958/0.943, 0.948
+U-Net, 350 masks   255      0.941/0.910  0.934/0.907        0.960/0.943, 0.947
+=================  =======  ===========  =================  =====================
+
+The network's IoU hardly depends on the number of masks past 25 here (one synthetic finger
+model); the refined outline scores 0.01–0.02 lower on these views (its inward bias,
+:func:`autolabel.segment.refine_boundary`), while on raw sessions it brings the labels 2–4×
+closer (``benchmarks/bench_raw.py``). Inference: 167 view images/s as predicted, 52 with the
+outline refined (GrabCut, ~13 ms a view), at any batch size.
 """
 
 from __future__ import annotations
