@@ -18,7 +18,10 @@ CLI's default (two workers, the session split between them), 4.41 with ``--jobs 
 process, one worker, 5.4 frames/s: fit 132 ms a frame (71 %), tips 31, targets 9, measure 7,
 masks 5, write 1.5. (With a 16-frame short session, which one worker labels alone, the
 default had looked slower than ``--jobs 1``, 3.8 against 5.1: the second worker's start-up
-was in the difference.)
+was in the difference.) A later run with ``--baseline`` (43647a6, before the tips stage
+worked on the mask's bounding box): 8.28 → 10.14 frames/s with the defaults (1.22×), 7.53
+with ``--jobs 1``; fit 90 ms a frame, tips 16. This machine's speed varied by ±15 % between
+runs that day: compare rows of one run only.
 """
 
 from __future__ import annotations
