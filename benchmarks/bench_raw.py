@@ -42,8 +42,12 @@ median 0.37–1.69 mm, 18 labels > 5 mm (desk thumb 14, cluttered 4); 0 no-finge
 accepted by either. The desk thumb's bad labels are a tip problem, not a mask one: its rear
 view sees the thumb end-on, the 2D tip lands 7–9 px off on the pad, the two views' axes are
 too close to coplanar for the vertex correction, and the fit follows the tip consistently in
-both views and in time, which no check sees. ``--keep DIR`` keeps the sessions, datasets and
-models for a look.
+both views and in time, which no check sees. All 16 sessions (both hands; the same model):
+learned IoU 0.54–0.98, 16–100 % accepted, **44 labels > 5 mm** (left hands add flat/noisy
+thumbs 6, desk thumb 8, cluttered 13); after one self-training round on all 16, IoU
+0.61–0.98, 66–100 %, median 0.29–3.60 mm, **34 labels > 5 mm** (desk and cluttered thumbs
+and cluttered indexes); 0 no-finger frames accepted. ``--keep DIR`` keeps the sessions,
+datasets and models for a look.
 """
 
 from __future__ import annotations
