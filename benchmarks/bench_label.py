@@ -39,6 +39,7 @@ import jax
 
 from autolabel import synth
 from autolabel.label import LabelSettings, RunSettings, label_sessions
+from autolabel.parallel import _cores
 
 TARGET_FPS = 50.0
 
@@ -85,7 +86,7 @@ def main(argv=None) -> int:
     # A session is split between workers only in pieces of at least this many frames; a short session
     # with fewer workers than the long one would put the extra workers' start-up into the difference.
     split = 2 * LabelSettings().fit.tracking.restart_every
-    workers = max(j or len(os.sched_getaffinity(0)) for j in jobs)
+    workers = max(j or _cores() for j in jobs)  # the CLI's default: one worker per core
     if args.short < workers * split:
         print(f"note: --short {args.short} keeps fewer than {workers} workers busy (pieces of at least {split} "
               f"frames): the marginal rates of more workers then include their start-up; use --short "
