@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -112,29 +113,44 @@ def test_label_writes_one_row_per_frame(session, labelled):
     assert read_table(out).schema.metadata[b"autolabel.settings"].count(b'"chunk":4') >= 1
 
 
-def test_killed_run_keeps_whole_chunks_and_resumes(session, labelled, tmp_path):
-    full_out, _ = labelled
-    full = load(full_out)
-    out = tmp_path / "crash.parquet"
-    cmd = [sys.executable, "-m", "autolabel.cli", "label", str(session.path), "--out", str(out),
-           "--chunk", str(CHUNK), "--quiet"]
+def _run_and_kill_after_first_chunk(cmd: list[str], out: Path, tmp_path: Path) -> bool:
+    """Run ``cmd`` and SIGKILL it once a chunk is committed; False if it finished first."""
     with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
-        proc = subprocess.Popen(cmd, stdout=so, stderr=se, env=_env())
+        proc = subprocess.Popen(cmd, stdout=so, stderr=se, env=_env(), preexec_fn=lambda: os.nice(10))
         try:
             # Kill as soon as the first chunk is done: its part file is in place and the
             # manifest lists it. (A part renamed into place a moment before its manifest
             # entry is recomputed on resume; tests/test_datasets.py covers that window.)
             deadline = time.monotonic() + 400
             while not (list(out.glob("part-*.parquet")) and _committed(out)):
-                assert proc.poll() is None, f"finished before the kill: {(tmp_path / 'stderr').read_text()}"
+                if proc.poll() is not None:
+                    assert proc.returncode == 0, (tmp_path / "stderr").read_text()
+                    return False
                 assert time.monotonic() < deadline, "no part file appeared"
-                time.sleep(0.02)
+                time.sleep(0.005)
             os.kill(proc.pid, signal.SIGKILL)
         finally:
             if proc.poll() is None:
                 proc.kill()
             proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    return proc.returncode == -signal.SIGKILL
+
+
+def test_killed_run_keeps_whole_chunks_and_resumes(session, labelled, tmp_path):
+    full_out, _ = labelled
+    full = load(full_out)
+    out = tmp_path / "crash.parquet"
+    cmd = [sys.executable, "-m", "autolabel.cli", "label", str(session.path), "--out", str(out),
+           "--chunk", str(CHUNK), "--quiet"]
+    # The kill has to land between the first chunk's commit and the last one's; on a loaded
+    # machine the last chunk can be done before this process sees the first, so the child runs
+    # niced and a run that finished first is retried (the output is removed; nothing is judged).
+    for _attempt in range(3):
+        shutil.rmtree(out, ignore_errors=True)
+        if _run_and_kill_after_first_chunk(cmd, out, tmp_path):
+            break
+    else:
+        raise AssertionError(f"the run finished before the kill, 3 times: {(tmp_path / 'stderr').read_text()}")
 
     # Whatever was on disk at the kill reads as whole chunks, in plain pyarrow and ours.
     parts = sorted(out.glob("part-*.parquet"))
