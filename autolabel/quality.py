@@ -11,6 +11,7 @@ as a pure function of the fits, so a benchmark can replay it with other threshol
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,7 +44,14 @@ class QualitySettings:
 
     Attributes
     ----------
-    min_iou : the fitted silhouette's IoU with the refined mask, in each view.
+    min_iou : the fitted silhouette's IoU with the refined mask, in each view, for masks the
+        session brings: those may be rough (``bench_flags``' harsh masks fit to good labels at
+        IoUs down to 0.14), so only a gross disagreement counts.
+    min_iou_segmented : the same where autolabel segmented the frames itself (the built-in or
+        a network segmenter; :class:`~autolabel.session.MaskSource`). Those masks follow the
+        image's edges, so a fit that leaves this much of them uncovered has followed
+        something else: on raw synthetic sessions, another finger's knuckles beside a thumb's
+        tip, or clutter (``benchmarks/bench_raw.py``; see :meth:`for_masks`).
     max_tip_error_px : distance between the projected 3D tip and the detected 2D tip.
     max_jump_mm : a fitted tip farther than this from its fitted neighbours on both sides
         (per frame at 30 fps, scaled by the session's fps) is an implausible jump; a spike,
@@ -76,6 +84,7 @@ class QualitySettings:
     """
 
     min_iou: float = 0.3
+    min_iou_segmented: float = 0.65
     max_tip_error_px: float = 12.0
     max_jump_mm: float = 30.0
     max_trend_ratio: float = 5.0
@@ -87,6 +96,10 @@ class QualitySettings:
     unconfirmed_neighbours: int = 2
     max_touch_error_mm: float | None = None
     max_touch_height_mm: float | None = None
+
+    def for_masks(self, segmented: bool) -> QualitySettings:
+        """Return the thresholds for a session's masks: ``min_iou_segmented`` where autolabel made them."""
+        return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented)) if segmented else self
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))

@@ -136,6 +136,9 @@ def fit_frames(
 def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJudgement, np.ndarray, np.ndarray]:
     """Judge a fitted track (:func:`autolabel.quality.judge_track`) with ``settings.quality`` and ``.smooth``.
 
+    The IoU threshold is the one for the session's masks
+    (:meth:`~autolabel.quality.QualitySettings.for_masks`: stricter where autolabel segmented the frames).
+
     Returns
     -------
     (verdict, fitted, tip_error_px) : the judgement, ``(N,)`` the frames with a finite fit,
@@ -146,7 +149,8 @@ def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJu
     fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
     failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
     tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
-    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, settings.quality, settings.smooth,
+    quality = settings.quality.for_masks(segmented=not session.has_masks)
+    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, quality, settings.smooth,
                           session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]))
     return verdict, fitted, tip_err
 

@@ -9,6 +9,7 @@ by the tests of this module.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -336,6 +337,17 @@ def test_session_without_masks_uses_the_builtin_segmenter(tmp_path):
     assert acc[present].sum() >= n - 1, list(d["reason"])
     err = np.linalg.norm(d["tip"][acc] - truth.tip[idx[acc]], axis=1)
     assert np.median(err) < 1.0, err
+
+    # Its masks are autolabel's own, so they are held to min_iou_segmented; masks a session
+    # brings are not (the same frames, with their masks, pass an impossible one).
+    impossible = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_iou_segmented=0.999))
+    label_sessions([truth.path], tmp_path / "strict.parquet", impossible, progress=False)
+    strict = load(tmp_path / "strict.parquet")
+    assert not strict["accepted"].any()
+    assert all("< 0.999" in r for r in strict["reason"][present]), list(strict["reason"])
+    given = synth.make_session(tmp_path / "given", "right", "index", "tap", n, rgb=True, no_finger_frames=n_empty)
+    label_sessions([given.path], tmp_path / "given.parquet", impossible, progress=False)
+    assert load(tmp_path / "given.parquet")["accepted"].sum() >= n - 1
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -127,3 +127,23 @@ def test_a_fit_passing_among_failures_is_unconfirmed():
     assert one.accepted.all()
     two = judge_track(track[:2], np.ones(2, bool), [""] * 2, ious[:2], errs[:2], ray_gap_mm=np.array([14.0, 1.0]))
     assert two.accepted.tolist() == [False, True]
+
+
+def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
+    # A fit that covers 0.5 of its mask: rough given masks do that with good labels, masks
+    # that follow the image's edges (autolabel's segmenters) only when it followed something else.
+    q = QualitySettings()
+    assert q.min_iou < 0.5 < q.min_iou_segmented
+    assert q.for_masks(segmented=False) == q
+    strict = q.for_masks(segmented=True)
+    assert strict.min_iou == q.min_iou_segmented
+    assert QualitySettings(min_iou=0.8).for_masks(segmented=True).min_iou == 0.8  # never loosened
+    t = np.arange(30, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    ious = np.full((30, 2), 0.9)
+    ious[9, 0] = 0.5
+    given = judge_track(track, np.ones(30, bool), [""] * 30, ious, np.full((30, 2), 1.0), q)
+    made = judge_track(track, np.ones(30, bool), [""] * 30, ious, np.full((30, 2), 1.0), strict)
+    assert given.accepted.all()
+    assert not made.accepted[9] and made.reasons[9] == [f"IoU rear 0.50 < {q.min_iou_segmented}"]
+    assert made.accepted[np.arange(30) != 9].all()

@@ -196,7 +196,8 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
     q = fits.quality
     parts = [
         f"<p>{len(fits)} rows, {int(fitted_rows(a).sum())} fitted, {int(a['accepted'].sum())} accepted. Thresholds: "
-        f"IoU ≥ {q.get('min_iou', '?')}, 2D tip error ≤ {q.get('max_tip_error_px', '?')} px, "
+        f"IoU ≥ {q.get('min_iou', '?')} ({q.get('min_iou_segmented', q.get('min_iou', '?'))} on masks autolabel "
+        f"segmented), 2D tip error ≤ {q.get('max_tip_error_px', '?')} px, "
         f"jump ≤ {q.get('max_jump_mm', '?')} mm/frame at 30 fps. "
         f"Version {html.escape(str(fits.meta.get('version', '?')))}.</p>",
         _summary_table(a, fits.sessions),
