@@ -53,10 +53,13 @@ class SilhouetteSettings:
         default 1e-4 in NDC is 1.6 px² at 256 px).
     window : side ``S`` of the rendered window in px; must be a multiple of ``tile``.
     tile : side of the culling tiles in px.
-    faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit).
-        With the defaults and the built-in 260-face phalanges at ≥ 2 px/mm, σ = 1, the
-        fast path differs from the dense reference by at most 2e-4 (measured end-on
-        at 2 px/mm, the most crowded case; < 1e-6 from 2.5 px/mm, or with 64 faces).
+    faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit); the
+        Jacobian's cost grows with it. With the defaults and the built-in 260-face phalanges
+        at σ = 0.5–1, the fast path differs from the dense reference by at most 7e-5 at
+        2.5 px/mm, by 2e-4 at 2 px/mm on ``bench_rasterizer``'s frames and by 4e-3 at 2 px/mm
+        end-on, the most crowded case (48 faces: 6e-6, 3e-4; 32 faces: 1.5e-2 at 2.5 px/mm).
+        40 rather than 48 made the two-view Jacobian 1.2× cheaper and moved no fit of
+        ``bench_fit.py`` (tip and rotation errors the same to 0.001 mm and 0.01°).
     cull_tail : a face is skipped for a tile when its contribution there is below
         ``exp(−cull_tail)``; the margin is ``sqrt(cull_tail · σ)`` px.
     z_near_mm : faces with a vertex nearer the camera plane than this are dropped.
@@ -65,7 +68,7 @@ class SilhouetteSettings:
     sigma: float = 1.0
     window: int = 64
     tile: int = 4
-    faces_per_tile: int = 48
+    faces_per_tile: int = 40
     cull_tail: float = 16.0
     z_near_mm: float = 1.0
 
