@@ -11,7 +11,7 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 (``LabelReport.stage_seconds``), on the long session after a warm-up on the short one:
 ms per frame in each stage.
 
-    python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1]
+    python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1] [--repeat 1]
 
 Measured (2026-12-16, 2-core CPU, ``--short 64 --long 256``): 7.58 frames/s marginal with the
 CLI's default (two workers, the session split between them), 4.41 with ``--jobs 1``; in this
@@ -21,7 +21,11 @@ default had looked slower than ``--jobs 1``, 3.8 against 5.1: the second worker'
 was in the difference.) A later run with ``--baseline`` (43647a6, before the tips stage
 worked on the mask's bounding box): 8.28 → 10.14 frames/s with the defaults (1.22×), 7.53
 with ``--jobs 1``; fit 90 ms a frame, tips 16. This machine's speed varied by ±15 % between
-runs that day: compare rows of one run only.
+runs that day: compare rows of one run only. Since then ``--repeat`` interleaves the rows
+round by round; single rounds still scatter by ±25 % (``--short 64 --long 192 --repeat 3``,
+against 43647a6 again, after ``faces_per_tile`` 48 → 40): medians 6.73 → 7.32 frames/s with
+the defaults (1.09×; rounds 6.65–8.99 and 6.14–10.42), 4.63 with ``--jobs 1``; in this
+process fit 124 ms a frame (72 %), tips 24, targets 10, measure 6, masks 5, write 1.8.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from autolabel import synth
 from autolabel.label import LabelSettings, RunSettings, label_sessions
@@ -64,10 +69,16 @@ def cli_seconds(session: Path, out: Path, pythonpath: str | None, cache: Path, l
     return seconds
 
 
-def marginal(short: Path, long: Path, n_short: int, n_long: int, tmp: Path, pythonpath: str | None,
-             lanes: int = 1, jobs: int | None = None) -> tuple[float, float, float]:
+def warm(short: Path, tmp: Path, pythonpath: str | None, lanes: int = 1, jobs: int | None = None) -> Path:
+    """Run the CLI once so that its compilations are in its cache; return that cache."""
     cache = tmp / f"cache-{abs(hash(pythonpath))}"
-    cli_seconds(short, tmp / "warm.parquet", pythonpath, cache, lanes, jobs)  # compile once, into the cache
+    cli_seconds(short, tmp / "warm.parquet", pythonpath, cache, lanes, jobs)
+    return cache
+
+
+def marginal(short: Path, long: Path, n_short: int, n_long: int, tmp: Path, pythonpath: str | None,
+             cache: Path, lanes: int = 1, jobs: int | None = None) -> tuple[float, float, float]:
+    """``(frames/s, t_short, t_long)``: the marginal rate of one short and one long run."""
     t_short = cli_seconds(short, tmp / "short.parquet", pythonpath, cache, lanes, jobs)
     t_long = cli_seconds(long, tmp / "long.parquet", pythonpath, cache, lanes, jobs)
     return (n_long - n_short) / (t_long - t_short), t_short, t_long
@@ -81,6 +92,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lanes", type=int, default=1)
     ap.add_argument("--jobs", default="default,1",
                     help="comma-separated --jobs values this checkout's CLI is timed with (default: its own default)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds; each times every row once, in turn, so that drifts of the machine's speed hit "
+                         "all rows alike (the median is reported)")
     args = ap.parse_args(argv)
     jobs = [None if j == "default" else int(j) for j in args.jobs.split(",")]
     # A session is split between workers only in pieces of at least this many frames; a short session
@@ -101,11 +115,18 @@ def main(argv=None) -> int:
     rows = [(f"this checkout, --jobs {j or 'default'}", None, j) for j in jobs]
     if args.baseline:
         rows.insert(0, (f"baseline {args.baseline}", str(args.baseline.resolve()), None))
+    caches = {name: warm(short, tmp, path, args.lanes, j) for name, path, j in rows}
+    runs: dict[str, list[tuple[float, float, float]]] = {name: [] for name, _, _ in rows}
+    for _ in range(args.repeat):
+        for name, path, j in rows:
+            runs[name].append(marginal(short, long, args.short, args.long, tmp, path, caches[name], args.lanes, j))
     rates = {}
-    for name, path, j in rows:
-        fps, ts, tl = marginal(short, long, args.short, args.long, tmp, path, args.lanes, j)
+    for name, _, _ in rows:
+        fps, ts, tl = (float(np.median(x)) for x in zip(*runs[name], strict=True))
         rates[name] = fps
-        print(f"{name:40s} marginal {fps:6.2f} frames/s  (short {ts:6.1f} s, long {tl:6.1f} s, end to end)")
+        each = [r[0] for r in runs[name]]
+        spread = f", {min(each):.2f}–{max(each):.2f} over {args.repeat} rounds" if args.repeat > 1 else ""
+        print(f"{name:40s} marginal {fps:6.2f} frames/s  (short {ts:6.1f} s, long {tl:6.1f} s, end to end{spread})")
     if args.baseline:
         base = rates[rows[0][0]]
         for name, _, _ in rows[1:]:
