@@ -152,8 +152,9 @@ def test_default_settings_do_not_overflow(mesh, camera, poses, name):
     """The defaults meet their stated tolerance (2e-4) for the built-in mesh at ~2.5 px/mm.
 
     FAILED with the former tile=8, faces_per_tile=48, cull_tail=20: fast − dense max |Δ|
-    1e-4–5.3e-3 at σ = 1; and with faces_per_tile=32 (1.5e-2). The default 40: 6.4e-5. A tile may still drop faces (``tile_overflow`` > 0) without harm:
-    they are ranked so that what is dropped lies behind deeper faces.
+    1e-4–5.3e-3 at σ = 1; and with faces_per_tile=32 (1.5e-2). The default 40: 6.4e-5. A
+    tile may still drop faces (``tile_overflow`` > 0) without harm: they are ranked so that
+    what is dropped lies behind deeper faces.
     """
     faces = jnp.asarray(mesh.faces)
     world = jnp.asarray(_world(mesh, poses, name), jnp.float32)
