@@ -26,9 +26,10 @@ weight map, matched target, runs of 16 frames):
 * ``velocity``: warm starts turned on at the previous frames' rate (``TrackingSettings.predict``);
 * ``window=48``, ``window=32``: a smaller silhouette window (samples a side; the sample
   pitch grows to keep the mask in view), a cheaper Jacobian at a coarser pitch;
-* ``faces=40``, ``faces=32``, ``faces=24``: fewer faces per culling tile
-  (:attr:`~autolabel.rasterizer.SilhouetteSettings.faces_per_tile`, default 48), a cheaper
-  Jacobian as long as no unsaturated tile has more faces in reach;
+* ``faces=48``, ``faces=32``, ``faces=24``: more or fewer faces per culling tile
+  (:attr:`~autolabel.rasterizer.SilhouetteSettings.faces_per_tile`, default 40; 48 was the
+  former default), a cheaper Jacobian with fewer as long as no unsaturated tile has more
+  faces in reach;
 * ``warm-both``: warm-started frames run both stages too (by default they skip the first,
   tip-guided one);
 * ``smoothed``: the base fits smoothed in time (:mod:`autolabel.smooth`) over the frames
@@ -65,7 +66,7 @@ TARGET_FPS = 30.0
 MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in n]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
-            "warm-both", "velocity", "window=48", "window=32", "faces=40", "faces=32",
+            "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
             "faces=24", "truth-tips")
 
 
@@ -88,7 +89,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "velocity": (r(base, tracking=r(base.tracking, predict="velocity")), "detected"),
         "window=48": (r(base, silhouette=r(base.silhouette, window=48)), "detected"),
         "window=32": (r(base, silhouette=r(base.silhouette, window=32)), "detected"),
-        "faces=40": (r(base, silhouette=r(base.silhouette, faces_per_tile=40)), "detected"),
+        "faces=48": (r(base, silhouette=r(base.silhouette, faces_per_tile=48)), "detected"),
         "faces=32": (r(base, silhouette=r(base.silhouette, faces_per_tile=32)), "detected"),
         "faces=24": (r(base, silhouette=r(base.silhouette, faces_per_tile=24)), "detected"),
         "truth-tips": (base, "truth"),

@@ -43,15 +43,15 @@ accepted by either. The desk thumb's bad labels: in its rear view, which sees th
 end-on, the learned mask takes in the curled fingers' knuckles beside the thumb's tip; the
 rule puts the 2D tip at the bottom of that blob, 8–15 px off, the two views' axes are too
 close to coplanar for the vertex correction, and the fit follows the tip consistently in both
-views and in time; only the rear IoU (0.58–0.78 against ~0.85) shows it. All 16 sessions (both hands; the same model):
-learned IoU 0.54–0.98, 16–100 % accepted, **44 labels > 5 mm** (left hands add flat/noisy
+views and in time; only the rear IoU (0.58–0.78 against ~0.85) shows it. All 16 sessions
+(both hands; the same model): learned IoU 0.54–0.98, 16–100 % accepted, **44 labels > 5 mm** (left hands add flat/noisy
 thumbs 6, desk thumb 8, cluttered 13); after one self-training round on all 16, IoU
 0.61–0.98, 66–100 %, median 0.29–3.60 mm, **34 labels > 5 mm** (desk and cluttered thumbs
 and cluttered indexes); 0 no-finger frames accepted. With ``QualitySettings.min_iou_segmented``
 (0.65 on masks autolabel made, against 0.3): learned **30 labels > 5 mm** (flat left thumb
 4 → 0, desk thumbs 17 → 13, cluttered 21 → 15), the built-in figures unchanged; replayed on
-the self-trained round's fits, 34 → 25. ``--keep DIR`` keeps the sessions,
-datasets and models for a look.
+the self-trained round's fits, 34 → 25. ``--keep DIR`` keeps the sessions, datasets and
+models for a look.
 """
 
 from __future__ import annotations
