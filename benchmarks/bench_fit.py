@@ -30,6 +30,12 @@ weight map, matched target, runs of 16 frames):
   (:attr:`~autolabel.rasterizer.SilhouetteSettings.faces_per_tile`, default 40; 48 was the
   former default), a cheaper Jacobian with fewer as long as no unsaturated tile has more
   faces in reach;
+* ``tiles=all``: every tile of the window evaluated (``contour_tiles`` = all, as before
+  contour culling; by default only the 160 tiles nearest the contour are);
+* ``tol=0.06``: looser Cauchy tolerances (default 3e-2); ``steps=8``: at most 8 steps a
+  stage (default 15). Both trade accuracy for steps: on one run (30 frames, 4 combos)
+  1.25–1.34× and 1.13–1.28× the fit rate, tip medians within 0.05 mm of the base on every
+  row but clean left-thumb p95 0.39 → 0.62 and 0.61 mm; not taken;
 * ``warm-both``: warm-started frames run both stages too (by default they skip the first,
   tip-guided one);
 * ``smoothed``: the base fits smoothed in time (:mod:`autolabel.smooth`) over the frames
@@ -67,7 +73,7 @@ MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
             "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
-            "faces=24", "truth-tips")
+            "faces=24", "tiles=all", "tol=0.06", "steps=8", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
@@ -93,6 +99,9 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "faces=32": (r(base, silhouette=r(base.silhouette, faces_per_tile=32)), "detected"),
         "faces=24": (r(base, silhouette=r(base.silhouette, faces_per_tile=24)), "detected"),
         "truth-tips": (base, "truth"),
+        "tiles=all": (r(base, silhouette=r(base.silhouette, contour_tiles=base.silhouette.tiles)), "detected"),
+        "tol=0.06": (r(base, solver=r(base.solver, rtol=0.06, atol=0.06)), "detected"),
+        "steps=8": (r(base, solver=r(base.solver, max_steps=8)), "detected"),
     }
     return table[name]
 

@@ -8,11 +8,13 @@ random pose perturbations. For every frame and both views it times
 * their 6-column pose Jacobian ``(2, S, S, 6)`` by ``jax.jacfwd`` (what a Gauss–Newton /
   Levenberg–Marquardt fit needs each step),
 
-for the fast path over the whole batch and the dense reference over a sub-batch, each both
-with ``jax.vmap`` over frames and with ``jax.lax.map``. Prints ms per frame, dense/fast
-ratios, peak host RSS and device memory (where the backend reports it).
+for the fast path over the whole batch, the fast path evaluating every tile
+(``contour_tiles`` = all, as before contour culling) over the same batch, and the dense
+reference over a sub-batch, each both with ``jax.vmap`` over frames and with
+``jax.lax.map``. Prints ms per frame, the ratios to the fast path, peak host RSS and device
+memory (where the backend reports it).
 
-    python benchmarks/bench_rasterizer.py [--batch 64] [--window 64] [--faces-per-tile 48]
+    python benchmarks/bench_rasterizer.py [--batch 64] [--window 64] [--faces-per-tile 40] [--contour-tiles 160]
 
 Runs unchanged on CPU and GPU (everything is jitted; timings use ``block_until_ready``).
 """
@@ -20,6 +22,7 @@ Runs unchanged on CPU and GPU (everything is jitted; timings use ``block_until_r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import sys
 import time
@@ -102,6 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=SilhouetteSettings.window)
     ap.add_argument("--tile", type=int, default=SilhouetteSettings.tile)
     ap.add_argument("--faces-per-tile", type=int, default=SilhouetteSettings.faces_per_tile)
+    ap.add_argument("--contour-tiles", type=int, default=SilhouetteSettings.contour_tiles)
     ap.add_argument("--sigma", type=float, default=SilhouetteSettings.sigma, help="px²")
     ap.add_argument("--focal", type=float, default=300.0, help="px (300 ≈ 2 px/mm at 150 mm)")
     ap.add_argument("--repeats", type=int, default=5)
@@ -110,7 +114,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     settings = SilhouetteSettings(sigma=args.sigma, window=args.window, tile=args.tile,
-                                  faces_per_tile=args.faces_per_tile)
+                                  faces_per_tile=args.faces_per_tile, contour_tiles=args.contour_tiles)
+    every_tile = dataclasses.replace(settings, contour_tiles=settings.tiles)
     mesh = builtin("index")
     verts = jnp.asarray(mesh.vertices, jnp.float32)
     faces = jnp.asarray(mesh.faces, jnp.int32)
@@ -139,7 +144,7 @@ def main(argv=None) -> int:
     length_px = np.asarray(jnp.linalg.norm(uv0[:, :, mesh.tip_index] - uv0[:, :, base], axis=-1).mean(1))
     extent = np.asarray((uv0.max(-2) - uv0.min(-2)).max(-1).max(-1))
 
-    def views_fn(render):
+    def views_fn(render, settings):
         def frame(pose, origin):  # origin (2 views, 2)
             def one(cam, o):
                 uv, depth = project(cam, pose.apply(verts))
@@ -151,8 +156,9 @@ def main(argv=None) -> int:
             return jax.jacfwd(f)(jnp.zeros(6, jnp.float32))
         return frame, jac
 
-    fast_sil, fast_jac = views_fn(soft_silhouette)
-    dense_sil, dense_jac = views_fn(soft_silhouette_reference)
+    fast_sil, fast_jac = views_fn(soft_silhouette, settings)
+    all_sil, all_jac = views_fn(soft_silhouette, every_tile)
+    dense_sil, dense_jac = views_fn(soft_silhouette_reference, settings)
 
     def batched(fn, mode):
         if mode == "vmap":
@@ -164,12 +170,13 @@ def main(argv=None) -> int:
     results = {}
     for path, sil, jac, inputs in [
         ("fast", fast_sil, fast_jac, (poses, origins)),
+        ("all", all_sil, all_jac, (poses, origins)),
         *([] if args.no_dense else [("dense", dense_sil, dense_jac, sub)]),
     ]:
         n = inputs[1].shape[0]
         for mode in ("vmap", "lax.map"):
             for what, fn in (("silhouette", sil), ("jacobian", jac)):
-                reps = args.repeats if path == "fast" else min(args.repeats, 2)  # dense: ~s per call
+                reps = args.repeats if path != "dense" else min(args.repeats, 2)  # dense: ~s per call
                 t = timeit(batched(fn, mode), *inputs, repeats=reps)
                 ms = 1e3 * t / n
                 results[(path, mode, what)] = ms
@@ -185,6 +192,7 @@ def main(argv=None) -> int:
         fa = batched(fast_sil, "lax.map")(*sub)
         de = batched(dense_sil, "lax.map")(*sub)
         diff = float(jnp.max(jnp.abs(fa - de)))
+        all_diff = float(jnp.max(jnp.abs(fa - batched(all_sil, "lax.map")(*sub))))
         Jf = batched(fast_jac, "lax.map")(*sub)
         Jd = batched(dense_jac, "lax.map")(*sub)
         jdiff = float(jnp.linalg.norm(Jf - Jd) / jnp.linalg.norm(Jd))
@@ -202,12 +210,14 @@ def main(argv=None) -> int:
     print(f"batch       : {args.batch} frames (dense: {min(args.dense_batch, args.batch)}), "
           f"perturbation 0.05 rad / 1 mm, repeats {args.repeats} (median)")
     print(f"tile_overflow max over batch×views: {max_overflow}"
-          + ("" if diff is None else f";  fast vs dense: max|ΔA| {diff:.1e}, ‖ΔJ‖/‖J‖ {jdiff:.1e}"))
+          + ("" if diff is None else f";  fast vs dense: max|ΔA| {diff:.1e}, ‖ΔJ‖/‖J‖ {jdiff:.1e}; "
+                                      f"fast vs every tile: max|ΔA| {all_diff:.1e}"))
+    print("paths       : fast (the settings above), all (every tile evaluated), dense (the reference)")
     print()
-    print(f"{'path':6} {'mode':8} {'what':11} {'frames':>6} {'ms/frame':>9} {'dense/fast':>10}")
+    print(f"{'path':6} {'mode':8} {'what':11} {'frames':>6} {'ms/frame':>9} {'÷ fast':>10}")
     for path, mode, what, n, ms in rows:
         ratio = ""
-        if path == "dense":
+        if path != "fast":
             ref = results.get(("fast", mode, what)) or results.get(("fast", "lax.map", what))
             ratio = f"{ms / ref:10.1f}"
         print(f"{path:6} {mode:8} {what:11} {n:6d} {ms:9.3f} {ratio:>10}")

@@ -10,6 +10,7 @@ time) at ~2.5 px/mm, 64² window, CPU float32/float64; the assertions leave room
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
@@ -178,6 +179,52 @@ def test_overflow_diagnostic_is_not_vacuous(mesh, camera, poses):
     fast = np.asarray(_render(camera, world, faces, origin, s))
     dense = np.asarray(_render(camera, world, faces, origin, s, dense=True))
     assert np.abs(fast - dense).max() > 1e-3
+
+
+@pytest.mark.parametrize("name", POSE_NAMES)
+def test_contour_tiles_leave_out_only_tiles_out_of_reach(mesh, camera, poses, name):
+    """At tile 4 (256 tiles) with the default 160 contour tiles, the fast path is still the formula.
+
+    The tiles left out are empty or saturated ones (``tile_overflow`` 0 with roomy faces), so
+    the window equals the dense reference, and every tile evaluated gives the same values.
+    """
+    faces = jnp.asarray(mesh.faces)
+    world = jnp.asarray(_world(mesh, poses, name), jnp.float32)
+    s = SilhouetteSettings(sigma=1.0, tile=4, faces_per_tile=160, cull_tail=20.0)
+    assert s.contour_tiles < s.tiles == 256
+    origin = _origin(camera, world, s)
+    assert int(_overflow(camera, world, faces, origin, s)) == 0
+    fast = np.asarray(_render(camera, world, faces, origin, s))
+    every = np.asarray(_render(camera, world, faces, origin, dataclasses.replace(s, contour_tiles=s.tiles)))
+    dense = np.asarray(_render(camera, world, faces, origin, s, dense=True))
+    assert dense.max() > 0.999 and 0.05 < dense.mean() < 0.6  # in view
+    assert np.abs(fast - dense).max() < 1e-4
+    assert np.abs(fast - every).max() < 1e-6
+
+
+def test_too_few_contour_tiles_are_reported_and_filled_by_side(mesh, camera, poses):
+    """Too few contour tiles: ``tile_overflow`` says so, and the window is wrong.
+
+    What is left out is filled with exactly 1 inside the silhouette and 0 outside (not left at 0).
+    """
+    faces = jnp.asarray(mesh.faces)
+    world = jnp.asarray(_world(mesh, poses, "sideways"), jnp.float32)
+    s = SilhouetteSettings(sigma=1.0, tile=4, faces_per_tile=160, cull_tail=20.0, contour_tiles=24)
+    origin = _origin(camera, world, s)
+    assert int(_overflow(camera, world, faces, origin, s)) > 0
+    fast = np.asarray(_render(camera, world, faces, origin, s))
+    dense = np.asarray(_render(camera, world, faces, origin, s, dense=True))
+    assert np.abs(fast - dense).max() > 1e-2
+    blocks = fast.reshape(16, 4, 16, 4).transpose(0, 2, 1, 3).reshape(256, 16)
+    filled = np.all(blocks == blocks[:, :1], axis=1) & np.isin(blocks[:, 0], (0.0, 1.0))
+    assert filled.sum() >= 256 - 24
+    # Which side of the outline each tile centre is on: the dense formula, nearly hard
+    # (σ = 1e-3 px²), sampled at the 16 × 16 tile centres.
+    uv, depth = project(camera, world)
+    centres = SilhouetteSettings(sigma=1e-3, window=16, tile=4)
+    inside = np.asarray(soft_silhouette_reference(uv, faces, origin + 1.5, centres, depth, scale=4.0)).ravel() > 0.5
+    assert 10 < inside.sum() < 200
+    np.testing.assert_array_equal(blocks[filled, 0] == 1.0, inside[filled])
 
 
 # ------------------------------------------------- b. 0.5 level set vs hard rasterizer

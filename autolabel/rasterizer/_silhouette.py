@@ -21,6 +21,14 @@ changes ``A`` there by less than ``exp(−cull_tail)`` (< 1e-8 by default), and 
 contains a whole tile by more than the margin, ``A = 1`` there whatever the others do. The
 result then equals the dense reference (:func:`soft_silhouette_reference`) unless an
 unsaturated tile has more than ``faces_per_tile`` faces in reach (:func:`tile_overflow`).
+
+Only the ``contour_tiles`` tiles nearest the silhouette's contour are evaluated. A tile
+left out is set to 1 when its centre lies inside a face, else 0: a centre deeper than ``r``
+inside a face, or farther than ``r`` from every face, makes that off by less than
+``exp(−(r − ρ)² / σ)`` per face in reach (``ρ`` the tile's half diagonal). Beyond
+``r = ρ + cull_margin`` the tiles left out are the empty and saturated ones, whose
+derivatives are 0 too; :func:`tile_overflow` counts the tiles within that reach of the
+contour that had no place.
 """
 
 from __future__ import annotations
@@ -53,6 +61,13 @@ class SilhouetteSettings:
         default 1e-4 in NDC is 1.6 px² at 256 px).
     window : side ``S`` of the rendered window in px; must be a multiple of ``tile``.
     tile : side of the culling tiles in px.
+    contour_tiles : tiles evaluated per window, those nearest the contour (static); the
+        others are set to 1 inside the silhouette and 0 outside. With the default window
+        and the built-in phalanges, 100 (median) to 146 of the 256 tiles are within reach
+        of the contour at the starting poses of ``bench_fit.py``'s sessions, so the
+        default 160 leaves out only empty and saturated tiles there; it made the two-view
+        Jacobian 1.4–1.6× cheaper than every tile (``bench_rasterizer.py``) with the same
+        values. ``window² / tile²`` (:attr:`tiles`) evaluates every tile.
     faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit); the
         Jacobian's cost grows with it. With the defaults and the built-in 260-face phalanges
         at σ = 0.5–1, the fast path differs from the dense reference by at most 7e-5 at
@@ -68,6 +83,7 @@ class SilhouetteSettings:
     sigma: float = 1.0
     window: int = 64
     tile: int = 4
+    contour_tiles: int = 160
     faces_per_tile: int = 40
     cull_tail: float = 16.0
     z_near_mm: float = 1.0
@@ -77,11 +93,19 @@ class SilhouetteSettings:
             raise ValueError(f"window ({self.window}) must be a multiple of tile ({self.tile})")
         if self.sigma <= 0:
             raise ValueError(f"sigma must be positive, got {self.sigma}")
+        if self.contour_tiles < 1 or self.faces_per_tile < 1:
+            raise ValueError(f"contour_tiles and faces_per_tile must be positive, got {self.contour_tiles}, "
+                             f"{self.faces_per_tile}")
 
     @property
     def cull_margin(self) -> float:
         """Distance (px) beyond which a face changes ``A`` by less than ``exp(−cull_tail)``."""
         return math.sqrt(self.cull_tail * self.sigma)
+
+    @property
+    def tiles(self) -> int:
+        """Tiles in the window, ``(window / tile)²``."""
+        return (self.window // self.tile) ** 2
 
 
 def _closest_edge(px, py, tri):
@@ -187,16 +211,21 @@ def _tile_keys(tri, valid, settings: SilhouetteSettings):
 
 
 def _tile_selection(tri, valid, settings: SilhouetteSettings):
-    """Faces ``(T, K)`` each tile evaluates, and whether each can matter there.
+    """Choose the tiles ``(M,)`` to evaluate, their faces ``(M, K)`` and whether each face can matter there.
 
-    Faces are ranked by signed distance from the tile centre, deepest-inside first: a face
-    that contains the whole tile by more than the margin already makes ``A = 1`` there, so
-    what is dropped when a tile is crowded is always behind such faces or far away.
+    Also returns ``(T,)`` True for the tiles whose centre is inside the silhouette (the value
+    of a tile left out). Tiles are ranked by the distance of their centre from the contour
+    (a lower bound inside: the depth in the deepest face), nearest first. Faces are ranked by
+    signed distance from the tile centre, deepest-inside first: a face that contains the
+    whole tile by more than the margin already makes ``A = 1`` there, so what is dropped
+    when a tile is crowded is always behind such faces or far away.
     """
     signed, reach = _tile_keys(tri, valid, settings)
+    depth = jnp.min(signed, axis=1)  # < 0: inside a face by that much
+    tiles = jax.lax.top_k(-jnp.abs(depth), min(settings.contour_tiles, settings.tiles))[1]
     k = min(settings.faces_per_tile, tri.shape[0])
-    neg, idx = jax.lax.top_k(-signed, k)
-    return idx, -neg <= reach
+    neg, idx = jax.lax.top_k(-signed[tiles], k)
+    return tiles, idx, -neg <= reach, depth < 0
 
 
 def tile_overflow(
@@ -207,16 +236,20 @@ def tile_overflow(
     depth: Float[Array, " V"] | None = None,
     scale: Float[Array, ""] | float = 1.0,
 ) -> Int[Array, ""]:
-    """Count the faces the most crowded unsaturated tile drops (0: the fast path is exact to ~1e-8).
+    """Count what the fast path leaves out within reach (0: it is exact to ~1e-8).
 
-    A tile is saturated when one face contains all its pixels by more than the margin.
+    The larger of the faces that the most crowded unsaturated tile drops and the tiles
+    within reach of the contour beyond ``contour_tiles``. A tile is saturated when one face
+    contains all its pixels by more than the margin.
     """
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
     tri = tri / scale
     signed, reach = _tile_keys(jax.lax.stop_gradient(tri), valid, settings)
     relevant = jnp.sum(signed <= reach, axis=1)
     saturated = jnp.min(signed, axis=1) < -reach
-    return jnp.max(jnp.where(saturated, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
+    faces_dropped = jnp.max(jnp.where(saturated, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
+    near_contour = jnp.sum(jnp.abs(jnp.min(signed, axis=1)) <= reach)
+    return jnp.maximum(faces_dropped, near_contour - settings.contour_tiles)
 
 
 def _tile_pixels(settings: SilhouetteSettings, dtype):
@@ -229,10 +262,10 @@ def _tile_pixels(settings: SilhouetteSettings, dtype):
     return pu[..., None], pv[..., None]
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _tiled_coverage(sel, near, inv_sigma, settings: SilhouetteSettings):
-    """Compute ``A`` per tile pixel ``(T, t²)`` from each tile's faces ``sel (T, K, 3, 2)``."""
-    pu, pv = _tile_pixels(settings, sel.dtype)
+@partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _tiled_coverage(sel, near, inv_sigma, tiles, settings: SilhouetteSettings):
+    """Compute ``A`` per pixel ``(M, t²)`` of the tiles ``tiles (M,)`` from their faces ``sel (M, K, 3, 2)``."""
+    pu, pv = (p[tiles] for p in _tile_pixels(settings, sel.dtype))
     sd2 = _signed_d2(pu, pv, sel[:, None])
     terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 * inv_sigma), 0.0)
     return -jnp.expm1(-jnp.sum(terms, axis=-1))
@@ -243,9 +276,9 @@ def _tiled_coverage_jvp(settings, primals, tangents):
     # dA/dx_j = (1 − A) · sigmoid(x_j) with x_j = δd²_j / σ. The per-pair coefficients
     # depend on the primal only, so under jacfwd's 6 tangents they are computed once and
     # contracted with each tangent by one small matmul per tile.
-    sel, near, inv_sigma = primals
-    sel_dot, _, inv_sigma_dot = tangents
-    pu, pv = _tile_pixels(settings, sel.dtype)
+    sel, near, inv_sigma, tiles = primals
+    sel_dot, _, inv_sigma_dot, _ = tangents
+    pu, pv = (p[tiles] for p in _tile_pixels(settings, sel.dtype))
     sd2, grads = _closest_edge(pu, pv, sel[:, None])
     x = sd2 * inv_sigma
     terms = jnp.where(near[:, None, :], jax.nn.softplus(x), 0.0)
@@ -289,9 +322,10 @@ def soft_silhouette(
     tri, valid = _face_vertices(verts_uv, faces, depth, origin, settings.z_near_mm)
     tri = tri / scale
     # The cull margin stays the scale-1 one: conservative for scale >= 1.
-    idx, near = _tile_selection(jax.lax.stop_gradient(tri), valid, settings)  # (T, K)
+    tiles, idx, near, inside = _tile_selection(jax.lax.stop_gradient(tri), valid, settings)  # (M,), (M, K)
     inv_sigma = jnp.asarray(scale, tri.dtype) ** 2 / settings.sigma
-    A = _tiled_coverage(tri[idx], near, inv_sigma, settings)  # (T, t²)
+    A = jnp.broadcast_to(inside.astype(tri.dtype)[:, None], (n * n, t * t))
+    A = A.at[tiles].set(_tiled_coverage(tri[idx], near, inv_sigma, tiles, settings))  # (T, t²)
     return A.reshape(n, n, t, t).transpose(0, 2, 1, 3).reshape(settings.window, settings.window)
 
 
