@@ -5,7 +5,7 @@ short and a long one. The end-to-end figure is the *marginal* rate of ``autolabe
 run as a subprocess: ``(n_long − n_short) / (t_long − t_short)``, so start-up, the JAX
 import and compilation cancel (the compilation cache is warmed by one run first). With
 ``--baseline DIR`` the same CLI of another checkout (e.g. ``git worktree add DIR <rev>``)
-is timed in the same run, on the same sessions.
+is timed in the same run, on the same sessions, with the same ``--jobs`` values.
 
 The per-stage table comes from :func:`autolabel.label.label_sessions` in this process
 (``LabelReport.stage_seconds``), on the long session after a warm-up on the short one:
@@ -113,8 +113,8 @@ def main(argv=None) -> int:
           f"(views + masks) made in {time.perf_counter() - t0:.0f} s")
 
     rows = [(f"this checkout, --jobs {j or 'default'}", None, j) for j in jobs]
-    if args.baseline:
-        rows.insert(0, (f"baseline {args.baseline}", str(args.baseline.resolve()), None))
+    if args.baseline:  # the baseline with the same --jobs values, first
+        rows = [(f"baseline, --jobs {j or 'default'}", str(args.baseline.resolve()), j) for j in jobs] + rows
     caches = {name: warm(short, tmp, path, args.lanes, j) for name, path, j in rows}
     runs: dict[str, list[tuple[float, float, float]]] = {name: [] for name, _, _ in rows}
     for _ in range(args.repeat):
@@ -128,9 +128,9 @@ def main(argv=None) -> int:
         spread = f", {min(each):.2f}–{max(each):.2f} over {args.repeat} rounds" if args.repeat > 1 else ""
         print(f"{name:40s} marginal {fps:6.2f} frames/s  (short {ts:6.1f} s, long {tl:6.1f} s, end to end{spread})")
     if args.baseline:
-        base = rates[rows[0][0]]
-        for name, _, _ in rows[1:]:
-            print(f"{name}: speed-up {rates[name] / base:.2f}× over the baseline")
+        print(f"baseline: {args.baseline}")
+        for (base, _, _), (name, _, j) in zip(rows[: len(jobs)], rows[len(jobs):], strict=True):
+            print(f"--jobs {j or 'default'}: speed-up {rates[name] / rates[base]:.2f}× over the baseline")
 
     label_sessions([short], tmp / "api-warm.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))
     rep = label_sessions([long], tmp / "api.parquet", LabelSettings(), progress=False, run=RunSettings(args.lanes))

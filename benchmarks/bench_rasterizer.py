@@ -17,6 +17,13 @@ memory (where the backend reports it).
     python benchmarks/bench_rasterizer.py [--batch 64] [--window 64] [--faces-per-tile 40] [--contour-tiles 160]
 
 Runs unchanged on CPU and GPU (everything is jitted; timings use ``block_until_ready``).
+
+Measured (2026-12-16, 2-core CPU, defaults): the two-view Jacobian 8.64 ms a frame with
+``lax.map`` and 9.57 with ``vmap``; every tile evaluated, 9.90 and 15.79 (1.1× and 1.7×);
+the silhouette alone 3.20 against 5.26 ms. The fast path's values equal every tile's
+(max |ΔA| 0) and the dense reference's to 2.0e-4. (Placing the contour tiles by a scatter
+instead of a gather had given 6.56 against 9.19 ms with ``lax.map``, but made single-frame
+Jacobians slower, and ``autolabel label``'s fit gained 8 % instead of 1.35×.)
 """
 
 from __future__ import annotations

@@ -65,9 +65,10 @@ class SilhouetteSettings:
         others are set to 1 inside the silhouette and 0 outside. With the default window
         and the built-in phalanges, 100 (median) to 146 of the 256 tiles are within reach
         of the contour at the starting poses of ``bench_fit.py``'s sessions, so the
-        default 160 leaves out only empty and saturated tiles there; it made the two-view
-        Jacobian 1.4–1.6× cheaper than every tile (``bench_rasterizer.py``) with the same
-        values. ``window² / tile²`` (:attr:`tiles`) evaluates every tile.
+        default 160 leaves out only empty and saturated tiles there. With the same values,
+        the two-view Jacobian cost 1.1× (``lax.map``) to 1.7× (``vmap``) less than with
+        every tile in ``bench_rasterizer.py``, and the fit stage of ``autolabel label``
+        1.35× less. ``window² / tile²`` (:attr:`tiles`) evaluates every tile.
     faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit); the
         Jacobian's cost grows with it. With the defaults and the built-in 260-face phalanges
         at σ = 0.5–1, the fast path differs from the dense reference by at most 7e-5 at
@@ -222,7 +223,10 @@ def _tile_selection(tri, valid, settings: SilhouetteSettings):
     """
     signed, reach = _tile_keys(tri, valid, settings)
     depth = jnp.min(signed, axis=1)  # < 0: inside a face by that much
-    tiles = jax.lax.top_k(-jnp.abs(depth), min(settings.contour_tiles, settings.tiles))[1]
+    if settings.contour_tiles >= settings.tiles:
+        tiles = jnp.arange(settings.tiles)
+    else:
+        tiles = jax.lax.top_k(-jnp.abs(depth), settings.contour_tiles)[1]
     k = min(settings.faces_per_tile, tri.shape[0])
     neg, idx = jax.lax.top_k(-signed[tiles], k)
     return tiles, idx, -neg <= reach, depth < 0
@@ -253,19 +257,21 @@ def tile_overflow(
 
 
 def _tile_pixels(settings: SilhouetteSettings, dtype):
-    """Pixel centres of every tile in window coordinates: ``(T, t², 1)`` each for u and v."""
-    t, n = settings.tile, settings.window // settings.tile
-    lu, lv = _window_pixels(t, dtype)
-    cu, cv = _window_pixels(n, dtype)
-    pu = lu.reshape(1, -1) + t * cu.reshape(-1, 1)
-    pv = lv.reshape(1, -1) + t * cv.reshape(-1, 1)
-    return pu[..., None], pv[..., None]
+    """Pixel centres of a tile relative to its top-left pixel: ``(1, t², 1)`` each for u and v."""
+    lu, lv = _window_pixels(settings.tile, dtype)
+    return lu.reshape(1, -1, 1), lv.reshape(1, -1, 1)
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(4,))
-def _tiled_coverage(sel, near, inv_sigma, tiles, settings: SilhouetteSettings):
-    """Compute ``A`` per pixel ``(M, t²)`` of the tiles ``tiles (M,)`` from their faces ``sel (M, K, 3, 2)``."""
-    pu, pv = (p[tiles] for p in _tile_pixels(settings, sel.dtype))
+def _tile_corners(tiles, settings: SilhouetteSettings, dtype):
+    """Window coordinates ``(M, 2)`` of the top-left pixel of each tile in ``tiles (M,)``."""
+    n = settings.window // settings.tile
+    return settings.tile * jnp.stack([tiles % n, tiles // n], axis=-1).astype(dtype)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _tiled_coverage(sel, near, inv_sigma, settings: SilhouetteSettings):
+    """Compute ``A`` per pixel ``(M, t²)`` of tiles from their faces ``sel (M, K, 3, 2)`` in tile coordinates."""
+    pu, pv = _tile_pixels(settings, sel.dtype)
     sd2 = _signed_d2(pu, pv, sel[:, None])
     terms = jnp.where(near[:, None, :], jax.nn.softplus(sd2 * inv_sigma), 0.0)
     return -jnp.expm1(-jnp.sum(terms, axis=-1))
@@ -276,9 +282,9 @@ def _tiled_coverage_jvp(settings, primals, tangents):
     # dA/dx_j = (1 − A) · sigmoid(x_j) with x_j = δd²_j / σ. The per-pair coefficients
     # depend on the primal only, so under jacfwd's 6 tangents they are computed once and
     # contracted with each tangent by one small matmul per tile.
-    sel, near, inv_sigma, tiles = primals
-    sel_dot, _, inv_sigma_dot, _ = tangents
-    pu, pv = (p[tiles] for p in _tile_pixels(settings, sel.dtype))
+    sel, near, inv_sigma = primals
+    sel_dot, _, inv_sigma_dot = tangents
+    pu, pv = _tile_pixels(settings, sel.dtype)
     sd2, grads = _closest_edge(pu, pv, sel[:, None])
     x = sd2 * inv_sigma
     terms = jnp.where(near[:, None, :], jax.nn.softplus(x), 0.0)
@@ -324,8 +330,15 @@ def soft_silhouette(
     # The cull margin stays the scale-1 one: conservative for scale >= 1.
     tiles, idx, near, inside = _tile_selection(jax.lax.stop_gradient(tri), valid, settings)  # (M,), (M, K)
     inv_sigma = jnp.asarray(scale, tri.dtype) ** 2 / settings.sigma
-    A = jnp.broadcast_to(inside.astype(tri.dtype)[:, None], (n * n, t * t))
-    A = A.at[tiles].set(_tiled_coverage(tri[idx], near, inv_sigma, tiles, settings))  # (T, t²)
+    # Each tile's faces in the tile's own coordinates: the pixel grid is then one constant.
+    corners = _tile_corners(tiles, settings, tri.dtype)[:, None, None, :]
+    A = _tiled_coverage(tri[idx] - corners, near, inv_sigma, settings)  # (M, t²)
+    if tiles.shape[0] < n * n:
+        # Placed by a gather from each tile's rank, not by a scatter of A: under jacfwd the
+        # scatter of the 6 tangents costs more on a CPU than the tiles it saves.
+        rank = jnp.zeros(n * n, jnp.int32).at[tiles].set(jnp.arange(tiles.shape[0], dtype=jnp.int32))
+        evaluated = jnp.zeros(n * n, bool).at[tiles].set(True)
+        A = jnp.where(evaluated[:, None], A[rank], inside.astype(A.dtype)[:, None])  # (T, t²)
     return A.reshape(n, n, t, t).transpose(0, 2, 1, 3).reshape(settings.window, settings.window)
 
 
