@@ -32,8 +32,8 @@ weight map, matched target, runs of 16 frames):
   faces in reach;
 * ``tiles=all``: every tile of the window evaluated (``contour_tiles`` = all, as before
   contour culling; by default only the 160 tiles nearest the contour are). One run (30
-  frames, 4 combos): every error and step count identical; the default fitted 1.13×
-  (clean) and 1.44× (noisy) as fast;
+  frames, 4 combos): every error and step count identical; the default fitted 1.51×
+  (clean) and 1.30× (noisy) as fast;
 * ``tol=0.06``: looser Cauchy tolerances (default 3e-2); ``steps=8``: at most 8 steps a
   stage (default 15). Both trade accuracy for steps: on one run (30 frames, 4 combos)
   1.25–1.34× and 1.13–1.28× the fit rate, tip medians within 0.05 mm of the base on every

@@ -26,6 +26,12 @@ round by round; single rounds still scatter by ±25 % (``--short 64 --long 192 -
 against 43647a6 again, after ``faces_per_tile`` 48 → 40): medians 6.73 → 7.32 frames/s with
 the defaults (1.09×; rounds 6.65–8.99 and 6.14–10.42), 4.63 with ``--jobs 1``; in this
 process fit 124 ms a frame (72 %), tips 24, targets 10, measure 6, masks 5, write 1.8.
+After contour tiles (``SilhouetteSettings.contour_tiles``), against f29f9bf with the same
+``--jobs`` values (``--repeat 2``): 9.01 → 10.36 frames/s with the defaults (1.15×; rounds
+7.74–10.27 and 9.82–10.90), 6.89 → 6.77 with ``--jobs 1`` (rounds 6.20–7.59 and 6.65–6.89,
+no gain shown); in this process fit 91 ms a frame (65 %), tips 26, targets 11, masks 6,
+measure 4, write 1.6. Labelling a 128-frame session in one process, alternating the two
+checkouts twice, the fit stage took 115–118 ms a frame before and 87–100 after.
 """
 
 from __future__ import annotations
