@@ -68,7 +68,7 @@ class SilhouetteSettings:
         default 160 leaves out only empty and saturated tiles there. With the same values,
         the two-view Jacobian cost 1.1× (``lax.map``) to 1.7× (``vmap``) less than with
         every tile in ``bench_rasterizer.py``, and the fit stage of ``autolabel label``
-        1.35× less. ``window² / tile²`` (:attr:`tiles`) evaluates every tile.
+        1.15–1.35× less. ``window² / tile²`` (:attr:`tiles`) evaluates every tile.
     faces_per_tile : faces each tile evaluates (static, for fixed shapes under jit); the
         Jacobian's cost grows with it. With the defaults and the built-in 260-face phalanges
         at σ = 0.5–1, the fast path differs from the dense reference by at most 7e-5 at
