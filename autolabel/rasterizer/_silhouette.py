@@ -250,9 +250,9 @@ def tile_overflow(
     tri = tri / scale
     signed, reach = _tile_keys(jax.lax.stop_gradient(tri), valid, settings)
     relevant = jnp.sum(signed <= reach, axis=1)
-    saturated = jnp.min(signed, axis=1) < -reach
-    faces_dropped = jnp.max(jnp.where(saturated, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
-    near_contour = jnp.sum(jnp.abs(jnp.min(signed, axis=1)) <= reach)
+    depth = jnp.min(signed, axis=1)
+    faces_dropped = jnp.max(jnp.where(depth < -reach, 0, jnp.maximum(0, relevant - settings.faces_per_tile)))
+    near_contour = jnp.sum(jnp.abs(depth) <= reach)
     return jnp.maximum(faces_dropped, near_contour - settings.contour_tiles)
 
 
@@ -336,9 +336,9 @@ def soft_silhouette(
     if tiles.shape[0] < n * n:
         # Placed by a gather from each tile's rank, not by a scatter of A: under jacfwd the
         # scatter of the 6 tangents costs more on a CPU than the tiles it saves.
-        rank = jnp.zeros(n * n, jnp.int32).at[tiles].set(jnp.arange(tiles.shape[0], dtype=jnp.int32))
-        evaluated = jnp.zeros(n * n, bool).at[tiles].set(True)
-        A = jnp.where(evaluated[:, None], A[rank], inside.astype(A.dtype)[:, None])  # (T, t²)
+        m = tiles.shape[0]
+        rank = jnp.full(n * n, m, jnp.int32).at[tiles].set(jnp.arange(m, dtype=jnp.int32))  # m: left out
+        A = jnp.where((rank < m)[:, None], A[jnp.minimum(rank, m - 1)], inside.astype(A.dtype)[:, None])  # (T, t²)
     return A.reshape(n, n, t, t).transpose(0, 2, 1, 3).reshape(settings.window, settings.window)
 
 
