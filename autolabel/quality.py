@@ -26,7 +26,7 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "isolated_fits", "neighbour_jumps",
+__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "neighbour_verdicts",
            "quality_reasons", "touch_reasons"]
 
 
@@ -77,6 +77,28 @@ class QualitySettings:
         most this far apart (RMS, mm); farther, the views found different things. Tips on
         the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
         3 mm rejects 2.6 % of the noisy masks' frames, every one with a 2D tip > 5 px off.
+    max_ray_gap_mm_segmented : the same where autolabel segmented the frames itself (see
+        :meth:`for_masks`): its masks follow the image, so its tips meet closer where they are
+        right, and a network's mask that stops short of the tip in one view (over screen
+        content of the finger's colour) moves that view's tip along the finger. On 16 raw
+        synthetic sessions not used to choose it (a seed of their own), 2 mm took the
+        accepted labels more than 5 mm off from 65 to 56 (a network trained on 50 masks) and
+        from 25 to 14 (after self-training), for 20 and 14 accepted labels fewer, and cost
+        the built-in segmenter none of 415; on the benchmark's own 16 sessions it changed
+        19 → 20 and 20 → 21 (10 and 5 labels fewer) and 448 → 447
+        (``benchmarks/bench_raw.py``).
+    min_confirming : a fit that passes its own checks while a fitted neighbour within
+        ``trend_half_window`` frames failed needs at least this many passing neighbours there
+        (0: not checked). Where the front end fails next door it is likely wrong here too,
+        only less visibly: a segmenter's masks degrade over a stretch of frames, and the fits
+        that still pass inside it, alone or in short runs, are the ones off by more. On 16
+        raw synthetic sessions segmented by a network trained on 50 masks, 3 took the
+        accepted labels more than 5 mm off from 30 to 19 and lost no good one; on 16 others
+        (another seed) 72 → 65; after a round of self-training 25 → 20 and 30 → 25; with the
+        built-in segmenter it cost 0 and 2 good labels of 448 and 417
+        (``benchmarks/bench_raw.py``). 1 is the rule of before: a fit is unconfirmed only
+        when none of its fitted neighbours passed. A fit with fewer than two fitted
+        neighbours has too little to go on and passes.
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not
@@ -93,13 +115,17 @@ class QualitySettings:
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
     max_ray_gap_mm: float = 3.0
-    unconfirmed_neighbours: int = 2
+    max_ray_gap_mm_segmented: float = 2.0
+    min_confirming: int = 3
     max_touch_error_mm: float | None = None
     max_touch_height_mm: float | None = None
 
     def for_masks(self, segmented: bool) -> QualitySettings:
-        """Return the thresholds for a session's masks: ``min_iou_segmented`` where autolabel made them."""
-        return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented)) if segmented else self
+        """Return the thresholds for a session's masks: the ``…_segmented`` ones where autolabel made them."""
+        if not segmented:
+            return self
+        return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented),
+                                   max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented))
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -146,20 +172,22 @@ def neighbour_jumps(tips: np.ndarray, fitted: np.ndarray) -> np.ndarray:
     return out
 
 
-def isolated_fits(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
-    """Per frame, its fitted neighbours within ``half_window`` frames when none of them passed, else 0.
+def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, how many of its neighbours within ``half_window`` frames passed, and how many failed.
 
-    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames.
+    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames; a neighbour *failed*
+    when it was fitted and did not pass. Returns ``(passed_around, failed_around)``, ``(N,)`` int.
     """
-    fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
-    n = len(fitted)
-    out = np.zeros(n, int)
-    for i in range(n):
-        lo, hi = max(0, i - half_window), min(n, i + half_window + 1)
-        near = np.r_[lo:i, i + 1:hi]
-        if not passed[near].any():
-            out[i] = int(fitted[near].sum())
-    return out
+    passed = np.asarray(passed, bool)
+    failed = np.asarray(fitted, bool) & ~passed
+    i = np.arange(len(passed))
+    lo, hi = np.maximum(i - half_window, 0), np.minimum(i + half_window + 1, len(passed))
+
+    def around(x):
+        total = np.concatenate([[0], np.cumsum(x, dtype=int)])
+        return total[hi] - total[lo] - x
+
+    return around(passed), around(failed)
 
 
 def quality_reasons(
@@ -289,14 +317,15 @@ def judge_track(
         worst = over[np.argmax(z[over])]
         reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
         use[worst] = False
-    # A fit that passes where every fitted neighbour failed agrees with nothing around it: the
-    # front end that failed next door is likely wrong here too, only less visibly.
-    k = quality.trend_half_window
-    failed_around = isolated_fits(fitted, use, k)
-    if quality.unconfirmed_neighbours > 0:
-        for i in np.flatnonzero(use & (failed_around >= quality.unconfirmed_neighbours)):
-            reasons[i].append(f"unconfirmed: its {failed_around[i]} fitted neighbours within {k} frames all failed "
-                              "their checks")
+    # A fit that passes beside failures needs passing neighbours to confirm it: the front end
+    # that failed next door is likely wrong here too, only less visibly.
+    k, m = quality.trend_half_window, quality.min_confirming
+    passed_around, failed_around = neighbour_verdicts(fitted, use, k)
+    fitted_around = passed_around + failed_around
+    if m > 0:
+        for i in np.flatnonzero(use & (failed_around > 0) & (passed_around < m) & (fitted_around >= 2)):
+            reasons[i].append(f"unconfirmed: {passed_around[i]} of its {fitted_around[i]} fitted neighbours within "
+                              f"{k} frames passed their checks (fewer than {m})")
     use &= np.array([not r for r in reasons], bool)
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)

@@ -22,7 +22,10 @@ Without the failures: 2 bad labels, both rejected, 2.1 % of good ones; 374 accep
 3.59 mm. Each frame's own fit is another matter: of the fits more than 5 mm off only 19 %
 are rejected, because the checks that would reject them (IoU, trend at a few mm) remove
 good fits with them, and the smoothed labels are worse for it; such fits are smoothed
-instead. Labelling 3.2 frames/s, compilation included.
+instead. Labelling 3.2 frames/s, compilation included. Again on 2026-12-16 (the same
+sessions; the pipeline has changed since): 5 bad labels, all rejected, 5.6 % of good ones
+rejected, 354 of 380 fitted accepted, median 1.61 mm, p95 3.42 mm, max 4.78 mm; the same with
+``min_confirming`` 1 (the neighbour rule of before) as with its default 3.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ from autolabel.rig import load_rig
 BAD_MM = 5.0
 OFF = QualitySettings(min_iou=0.0, max_tip_error_px=np.inf, max_jump_mm=np.inf, max_trend_ratio=np.inf,
                       min_trend_mm=np.inf, max_label_sigma_mm=np.inf, min_skin=0.0, max_ray_gap_mm=np.inf,
-                      unconfirmed_neighbours=0)
+                      min_confirming=0)
 
 
 def auc(x: np.ndarray, bad: np.ndarray, good: np.ndarray) -> float:
@@ -142,19 +145,25 @@ def main() -> None:
                     fb=np.mean(~accepted[bad_fit]) if bad_fit.any() else np.nan, fg=np.mean(~accepted[good_fit]),
                     err=err, accepted=accepted, sigma=sigma, badmask=bad, goodmask=good)
 
+    def summary(q: QualitySettings, title: str):
+        r = rates(q)
+        print(f"{title}:")
+        print(f"  labels: {r['bad']} bad; bad rejected {r['rb']:.1%}, good rejected {r['rg']:.1%}")
+        print(f"  own fits: bad rejected {r['fb']:.1%}, good rejected {r['fg']:.1%}")
+        acc = r["accepted"]
+        e = r["err"][acc]
+        print(f"  labels written as accepted: {acc.sum()} of {fitted.sum()} fitted, "
+              f"error median {np.median(e):.2f} mm, "
+              f"p95 {np.percentile(e, 95):.2f} mm, max {e.max():.2f} mm, > {BAD_MM} mm: {np.sum(e > BAD_MM)}")
+        for name in truths:
+            k = acc & (d["session"] == name)
+            print(f"    {name:24s} accepted {k.sum():3d}/{np.sum(fitted & (d['session'] == name)):3d}  "
+                  f"median {np.median(r['err'][k]):.2f} mm  p95 {np.percentile(r['err'][k], 95):.2f} mm")
+
     q0 = QualitySettings()
-    r0 = rates(q0)
-    print(f"defaults {q0}:")
-    print(f"  labels: {r0['bad']} bad; bad rejected {r0['rb']:.1%}, good rejected {r0['rg']:.1%}")
-    print(f"  own fits: bad rejected {r0['fb']:.1%}, good rejected {r0['fg']:.1%}")
-    acc = r0["accepted"]
-    e = r0["err"][acc]
-    print(f"  labels written as accepted: {acc.sum()} of {fitted.sum()} fitted, error median {np.median(e):.2f} mm, "
-          f"p95 {np.percentile(e, 95):.2f} mm, max {e.max():.2f} mm, > {BAD_MM} mm: {np.sum(e > BAD_MM)}")
-    for name in truths:
-        k = acc & (d["session"] == name)
-        print(f"    {name:24s} accepted {k.sum():3d}/{np.sum(fitted & (d['session'] == name)):3d}  "
-              f"median {np.median(r0['err'][k]):.2f} mm  p95 {np.percentile(r0['err'][k], 95):.2f} mm")
+    summary(q0, f"defaults {q0}")
+    # The neighbour rule as it was (one passing neighbour confirms a fit), for comparison.
+    summary(dataclasses.replace(q0, min_confirming=1), "the defaults with min_confirming=1")
     # How well each figure alone separates bad labels (flags off: every fit smoothed) from good ones.
     r_off = rates(OFF)
     figures = {

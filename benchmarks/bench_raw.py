@@ -50,8 +50,14 @@ thumbs 6, desk thumb 8, cluttered 13); after one self-training round on all 16, 
 and cluttered indexes); 0 no-finger frames accepted. With ``QualitySettings.min_iou_segmented``
 (0.65 on masks autolabel made, against 0.3): learned **30 labels > 5 mm** (flat left thumb
 4 → 0, desk thumbs 17 → 13, cluttered 21 → 15), the built-in figures unchanged; replayed on
-the self-trained round's fits, 34 → 25. ``--keep DIR`` keeps the sessions, datasets and
-models for a look.
+the self-trained round's fits, 34 → 25. With ``QualitySettings.min_confirming`` 3 (a fit
+beside failures needs 3 passing neighbours) and ``max_ray_gap_mm_segmented`` 2 (2026-12-16,
+the datasets of one run replayed through :func:`autolabel.quality.judge_track`, which
+reproduces what ``label_sessions`` writes), all 16 sessions: learned 30 → 20 labels > 5 mm
+(484 → 463 accepted), self-trained 25 → 21 (580 → 562), built-in 0 → 0 (448 → 447); on 16
+sessions of another seed (``--seed 11``), not used to choose either: learned 72 → 56 (555 →
+523), self-trained 30 → 14 (507 → 479), built-in 1 → 1 (417 → 415); 0 no-finger frames
+accepted throughout. ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
 from __future__ import annotations

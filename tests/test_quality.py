@@ -113,13 +113,14 @@ def test_a_fit_passing_among_failures_is_unconfirmed():
     ious, errs = np.full((20, 2), 0.9), np.full((20, 2), 1.0)
     v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
     assert v.accepted[:5].all() and not v.accepted[5:].any()
-    assert v.reasons[12] == ["unconfirmed: its 10 fitted neighbours within 5 frames all failed their checks"]
-    assert v.reasons[19][0].startswith("unconfirmed: its 5 fitted")
+    assert v.reasons[12] == ["unconfirmed: 0 of its 10 fitted neighbours within 5 frames passed their checks "
+                             "(fewer than 3)"]
+    assert v.reasons[19][0].startswith("unconfirmed: 0 of its 5 fitted")
     # Beside an accepted run, a passing fit is confirmed; with the check off, nothing changes.
     gaps[4:6] = 1.0
     v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
     assert v.accepted[:6].all() and not v.accepted[12]
-    off = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, QualitySettings(unconfirmed_neighbours=0),
+    off = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, QualitySettings(min_confirming=0),
                       ray_gap_mm=gaps)
     assert off.accepted[[12, 19]].all()
     # A lone frame, or one whose only fitted neighbour failed, has too little to go on: it passes.
@@ -127,6 +128,34 @@ def test_a_fit_passing_among_failures_is_unconfirmed():
     assert one.accepted.all()
     two = judge_track(track[:2], np.ones(2, bool), [""] * 2, ious[:2], errs[:2], ray_gap_mm=np.array([14.0, 1.0]))
     assert two.accepted.tolist() == [False, True]
+
+
+def test_short_runs_among_failures_need_confirming_neighbours():
+    # Fits fail from frame 8 on, except for a run of two (14-15) and a run of four (22-25):
+    # each fit of the pair has one passing neighbour, fewer than the 3 asked, so both go;
+    # the four confirm one another (3 each), as the fits at the end of the good run do.
+    t = np.arange(32, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    gaps = np.full(32, 14.0)
+    gaps[:8] = gaps[14:16] = gaps[22:26] = 1.0
+    ious, errs = np.full((32, 2), 0.9), np.full((32, 2), 1.0)
+    v = judge_track(track, np.ones(32, bool), [""] * 32, ious, errs, ray_gap_mm=gaps)
+    assert np.flatnonzero(v.accepted).tolist() == [*range(8), 22, 23, 24, 25]
+    assert v.reasons[14] == ["unconfirmed: 1 of its 10 fitted neighbours within 5 frames passed their checks "
+                             "(fewer than 3)"]
+    # min_confirming=1 is the rule that only asks for one passing neighbour: the pair stays.
+    one = judge_track(track, np.ones(32, bool), [""] * 32, ious, errs, QualitySettings(min_confirming=1),
+                      ray_gap_mm=gaps)
+    assert np.flatnonzero(one.accepted).tolist() == [*range(8), 14, 15, 22, 23, 24, 25]
+    # Frames not fitted at all (the finger out of view) are no failures: a run of two between
+    # them is not questioned.
+    fitted = np.zeros(32, bool)
+    fitted[14:16] = True
+    alone = judge_track(track, fitted, [""] * 32, ious, errs, ray_gap_mm=np.full(32, 1.0))
+    assert np.flatnonzero(alone.accepted).tolist() == [14, 15]
+    # Nor is a short track whose fits all pass.
+    short = judge_track(track[:3], np.ones(3, bool), [""] * 3, ious[:3], errs[:3], ray_gap_mm=np.full(3, 1.0))
+    assert short.accepted.all()
 
 
 def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
@@ -147,3 +176,22 @@ def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
     assert given.accepted.all()
     assert not made.accepted[9] and made.reasons[9] == [f"IoU rear 0.50 < {q.min_iou_segmented}"]
     assert made.accepted[np.arange(30) != 9].all()
+
+
+def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
+    # Rays 2.5 mm apart: within what rough given masks' tips reach, beyond what autolabel's own
+    # masks reach where their tips are right.
+    q = QualitySettings()
+    assert q.max_ray_gap_mm_segmented < 2.5 < q.max_ray_gap_mm
+    strict = q.for_masks(segmented=True)
+    assert strict.max_ray_gap_mm == q.max_ray_gap_mm_segmented and strict.min_iou == q.min_iou_segmented
+    assert QualitySettings(max_ray_gap_mm=1.0).for_masks(segmented=True).max_ray_gap_mm == 1.0  # never loosened
+    t = np.arange(30, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    gaps = np.full(30, 1.0)
+    gaps[9] = 2.5
+    args = (track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0))
+    assert judge_track(*args, q, ray_gap_mm=gaps).accepted.all()
+    made = judge_track(*args, strict, ray_gap_mm=gaps)
+    assert made.reasons[9] == [f"the views' tips do not meet (rays 2.5 mm apart > {q.max_ray_gap_mm_segmented})"]
+    assert made.accepted.sum() == 29
