@@ -5,8 +5,8 @@ and their image directions to the phalanx's 3D axis (:func:`autolabel.geometry.p
 where the views do not determine an axis, the hand and digit give a typical one
 (:func:`default_axis`). A phalanx's silhouettes barely tell its axis from the axis flipped,
 nor the nail side from the pad, so several hypotheses are built around that axis and its
-flip (:func:`hypotheses`), every frame's all scored by the first fit stage's loss in one
-compiled call, and the best kept.
+flip (:func:`hypotheses`), and one along the digit's typical axis, nail up, as well, every
+frame's all scored by the first fit stage's loss in one compiled call, and the best kept.
 """
 
 from __future__ import annotations
@@ -44,11 +44,23 @@ class InitSettings:
         (3°: below that the axis swings with a pixel of noise).
     hover_mm : height above the screen's centre of the start tip of frames whose tips do
         not triangulate (they are not fitted; the pose only fills the row).
+    typical_axis : also score a hypothesis along the digit's typical axis
+        (:func:`default_axis`), nail up, where the views give an axis. Two planes that meet at a few
+        degrees give an axis tens of degrees off, and every hypothesis around it can start
+        the fit in a wrong basin: a right thumb re-entering the view on a raw session
+        started 112–125° off, its fit 10 mm off and its warm-started successors with it,
+        while the typical axis's hypotheses scored 2.5–4× lower and fitted within 3.5 mm.
+        On 16 raw synthetic sessions of a seed not used to choose it, the accepted labels
+        more than 5 mm off went from 56 to 42 (masks of a network trained on 50) and from
+        1 to 0 (built-in segmenter); on ``benchmarks/bench_raw.py``'s own 16, 20 → 20 (a
+        network's masks). Scoring one hypothesis more costs about 1/7 of the scoring
+        (``autolabel label``'s ``targets`` stage), within the noise of a run.
     """
 
     rolls: tuple[float, ...] = (-np.pi / 3, 0.0, np.pi / 3)
     min_plane_angle_deg: float = 3.0
     hover_mm: float = 15.0
+    typical_axis: bool = True
 
 
 def default_axis(hand: str, digit: str) -> np.ndarray:
@@ -127,6 +139,9 @@ def geometric_init(
                 tip_mm = X
                 a = phalanx_axis(cameras, tips_uv[i], axes_uv[i], X, settings.min_plane_angle_deg)
         R, t = hypotheses(mesh_tip, tip_mm, axis if a is None else a, settings.rolls)
+        if settings.typical_axis:  # every frame, for one compiled shape; nail up, not flipped
+            R2, t2 = hypotheses(mesh_tip, tip_mm, axis, (0.0,))
+            R, t = np.concatenate([R, R2[:1]]), np.concatenate([t, t2[:1]])
         Rs.append(R)
         ts.append(t)
     R = jnp.asarray(np.stack(Rs), jnp.float32)

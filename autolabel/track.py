@@ -119,8 +119,9 @@ def fit_frames(
     n = len(preps)
     per_call = (run_length or fs.tracking.restart_every) * lanes
     padded = preps + _padding(-n % per_call)
-    with times("targets"):
-        frames = frame_targets(padded, rig, session.hand, session.digit, arrays, fs, settings.init)
+    with times("targets"):  # waited for: the start poses' scoring is dispatched asynchronously
+        frames = jax.block_until_ready(frame_targets(padded, rig, session.hand, session.digit, arrays, fs,
+                                                     settings.init))
     cams = rig.stacked(VIEWS)
     with times("fit"):
         out = jax.block_until_ready(fit_sequence(arrays, cams, frames, fs, lanes=lanes, run_length=run_length))
