@@ -31,7 +31,10 @@ After contour tiles (``SilhouetteSettings.contour_tiles``), against f29f9bf with
 7.74–10.27 and 9.82–10.90), 6.89 → 6.77 with ``--jobs 1`` (rounds 6.20–7.59 and 6.65–6.89,
 no gain shown); in this process fit 91 ms a frame (65 %), tips 26, targets 11, masks 6,
 measure 4, write 1.6. Labelling a 128-frame session in one process, alternating the two
-checkouts twice, the fit stage took 115–118 ms a frame before and 87–100 after.
+checkouts twice, the fit stage took 115–118 ms a frame before and 87–100 after. Until
+2026-12-16 the start poses' scoring (``autolabel.init``, dispatched asynchronously) was
+counted in the fit stage; the ``targets`` stage now waits for it: on that 128-frame session,
+targets 33–36 ms a frame and fit 48–52 (before: 8 and 74–79), tips 18, masks 4, measure 4.
 """
 
 from __future__ import annotations
