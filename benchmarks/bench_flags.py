@@ -24,7 +24,7 @@ are rejected, because the checks that would reject them (IoU, trend at a few mm)
 good fits with them, and the smoothed labels are worse for it; such fits are smoothed
 instead. Labelling 3.2 frames/s, compilation included. Again on 2026-12-16 (the same
 sessions; the pipeline has changed since): 5 bad labels, all rejected, 5.6 % of good ones
-rejected, 354 of 380 fitted accepted, median 1.61 mm, p95 3.42 mm, max 4.78 mm; the same with
+rejected, 354 of 380 fitted accepted, median 1.59 mm, p95 3.49 mm, max 4.78 mm; the same with
 ``min_confirming`` 1 (the neighbour rule of before) as with its default 3.
 """
 
