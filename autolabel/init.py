@@ -45,11 +45,11 @@ class InitSettings:
     hover_mm : height above the screen's centre of the start tip of frames whose tips do
         not triangulate (they are not fitted; the pose only fills the row).
     typical_axis : also score a hypothesis along the digit's typical axis
-        (:func:`default_axis`), nail up, where the views give an axis. Two planes that meet at a few
-        degrees give an axis tens of degrees off, and every hypothesis around it can start
-        the fit in a wrong basin: a right thumb re-entering the view on a raw session
-        started 112–125° off, its fit 10 mm off and its warm-started successors with it,
-        while the typical axis's hypotheses scored 2.5–4× lower and fitted within 3.5 mm.
+        (:func:`default_axis`), nail up, where the views give an axis. Two planes that meet
+        at a few degrees give an axis tens of degrees off, and every hypothesis around it
+        can start the fit in a wrong basin: a right thumb re-entering the view on a raw
+        session started 112–125° off, its fit 10 mm off and its warm-started successors
+        with it, while the typical axis scored 2.6–3.2× lower and fitted within 3.5 mm.
         On 16 raw synthetic sessions of a seed not used to choose it, the accepted labels
         more than 5 mm off went from 56 to 42 (masks of a network trained on 50) and from
         1 to 0 (built-in segmenter); on ``benchmarks/bench_raw.py``'s own 16, 20 → 20 (a

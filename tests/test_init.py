@@ -30,9 +30,9 @@ def right_thumb(tmp_path_factory):
 @pytest.mark.parametrize("turn_deg", [0.0, 60.0])
 def test_a_wrong_view_direction_is_outscored_by_the_typical_axis(right_thumb, turn_deg):
     # Perfect masks and tips (the truth's), the rear view's image direction turned: the axis
-    # the two views then give is tens of degrees off. The hypotheses around the right thumb's
-    # typical axis fit the silhouettes better and start ~20° off (measured 18-23°; the
-    # turned axis alone: 73-80°). With the true direction nothing changes (3-5°).
+    # the two views then give is tens of degrees off. The hypothesis along the right thumb's
+    # typical axis fits the silhouettes better and starts ~20° off (measured 18-23°; the
+    # turned axis's hypotheses alone: 73-80°). With the true direction nothing changes (3-5°).
     truth, rig, mesh, arrays = right_thumb
     c, s = np.cos(np.radians(turn_deg)), np.sin(np.radians(turn_deg))
     preps = []
