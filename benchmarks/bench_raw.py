@@ -57,7 +57,9 @@ reproduces what ``label_sessions`` writes), all 16 sessions: learned 30 → 20 l
 (484 → 463 accepted), self-trained 25 → 21 (580 → 562), built-in 0 → 0 (448 → 447); on 16
 sessions of another seed (``--seed 11``), not used to choose either: learned 72 → 56 (555 →
 523), self-trained 30 → 14 (507 → 479), built-in 1 → 1 (417 → 415); 0 no-finger frames
-accepted throughout. ``--keep DIR`` keeps the sessions, datasets and models for a look.
+accepted throughout. Then with ``InitSettings.typical_axis`` (labelled again): seed 11 learned
+56 → 42 (527 accepted), built-in 1 → 0 (415); the benchmark's own learned 20 → 20 (462).
+``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
 from __future__ import annotations
