@@ -35,6 +35,8 @@ checkouts twice, the fit stage took 115–118 ms a frame before and 87–100 aft
 2026-12-16 the start poses' scoring (``autolabel.init``, dispatched asynchronously) was
 counted in the fit stage; the ``targets`` stage now waits for it: on that 128-frame session,
 targets 33–36 ms a frame and fit 48–52 (before: 8 and 74–79), tips 18, masks 4, measure 4.
+With that and one more start hypothesis (``InitSettings.typical_axis``), against 472a9b0
+(``--repeat 2``, defaults): 11.37 → 10.79 frames/s (0.95×; rounds 11.33–11.41 and 10.65–10.93).
 """
 
 from __future__ import annotations
