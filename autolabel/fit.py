@@ -17,7 +17,8 @@ only.
 :func:`fit_sequence` runs consecutive frames through ``lax.scan`` in runs of
 ``TrackingSettings.restart_every`` frames, each frame starting from the previous frame's
 solution, or from its geometric initialisation when that scores a lower loss or the
-previous frame failed; ``lanes`` runs go side by side under ``vmap``. Shapes are static
+previous frame failed; a frame's start hypotheses can be left to the scan, which scores
+them only there (:attr:`FrameTargets.starts`). ``lanes`` runs go side by side under ``vmap``. Shapes are static
 (frames padded to whole runs), so a session compiles once. Failure is a value: every frame
 records its solver outcome (:data:`RESULT_NAMES`), its steps and whether its pose is usable;
 nothing raises inside the batch.
@@ -42,7 +43,7 @@ from .rasterizer import Camera, Pose, SilhouetteSettings, so3_log
 
 __all__ = [
     "RESULT_NAMES", "FitOutput", "FitSettings", "FrameTargets", "SolverSettings", "StageSettings", "TrackingSettings",
-    "fit_sequence", "result_name", "solve_frame", "stack",
+    "best_start", "fit_sequence", "result_name", "solve_frame", "stack",
 ]
 
 SOLVERS = ("lm", "gn", "bfgs", "gd")
@@ -121,6 +122,13 @@ class TrackingSettings:
         triangulated tip) unless that start's loss exceeds this multiple of the geometric
         initialisation's: the initialisation always matches the 2D tips, so an equal-loss
         test would nearly always pick it and lose the temporal information.
+    rescore_margin : where the start hypotheses are left to the fit to score
+        (:attr:`FrameTargets.starts`), a frame that follows a usable fit scores them all
+        (and may then refuse the warm start) only when its tracked start's loss exceeds
+        this multiple of the first hypothesis's; otherwise it starts warm, the others
+        unscored. Scoring 7 hypotheses costs about half of a warm frame's solve, and the
+        best of them beats the tracked start by ``warm_margin`` at a few frames in a
+        hundred. 0 scores every frame's, as scoring them ahead does.
     prior_per_rad2, prior_per_mm2 : a temporal prior on warm-started frames: the loss grows
         by ``prior_per_rad2 · |δω|² + prior_per_mm2 · |δt|²`` for a move ``δ`` from the
         previous frame's pose. Silhouettes of a short, round phalanx say little about its
@@ -131,6 +139,7 @@ class TrackingSettings:
     restart_every: int = 16
     predict: str = "previous"
     warm_margin: float = 1.5
+    rescore_margin: float = 1.0
     prior_per_rad2: float = 400.0
     prior_per_mm2: float = 0.05
 
@@ -168,10 +177,13 @@ class FrameTargets(eqx.Module):
     Attributes
     ----------
     views : :class:`~autolabel.losses.ViewTargets` with a leading view axis.
-    init : the geometric initial pose (:func:`autolabel.init.geometric_init`).
+    init : the geometric initial pose (:func:`autolabel.init.geometric_init`): the best of
+        ``starts``, or their first where they are left to the fit to score.
     valid : ``()`` bool, False for frames not to be fitted (padding, no finger).
-    init_loss : ``()`` the first stage's loss at ``init``.
+    init_loss : ``()`` the first stage's loss at ``init``; NaN where ``starts`` are left to
+        the fit, which scores them only where a frame needs them (:class:`TrackingSettings`).
     touch : the frame's touch, for the touch term of the loss, or None (no touch term).
+    starts : ``(K,)`` the start hypotheses (:func:`autolabel.init.start_hypotheses`), or None.
     """
 
     views: ViewTargets
@@ -179,6 +191,7 @@ class FrameTargets(eqx.Module):
     valid: jax.Array
     init_loss: jax.Array
     touch: TouchTarget | None = None
+    starts: Pose | None = None
 
 
 class FitOutput(eqx.Module):
@@ -260,6 +273,13 @@ def _dense_jacobian(fn):
         return r, jac @ tangents[0]
 
     return wrapped
+
+
+def best_start(problem: FitProblem, starts: Pose) -> tuple[Pose, jax.Array]:
+    """Return the start of least loss among ``starts`` ``(K,)`` under ``problem``, and its loss (NaN never wins)."""
+    scores = jax.vmap(problem.loss)(starts)
+    best = jnp.argmin(jnp.where(jnp.isnan(scores), jnp.inf, scores))
+    return jax.tree.map(lambda x: x[best], starts), scores[best]
 
 
 def solve_frame(
@@ -345,10 +365,18 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
             turning = prev_ok & before_ok
             R = jnp.where(turning, R @ before.rotation.T @ R, R)
         tracked = Pose(so3_log(R), frame.init.apply(mesh.tip) - R @ mesh.tip)
-        # Scored as the initialisation was, without the touch term.
+        # Scored as the initialisation is, without the touch term.
         unscored = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
-        warm = prev_ok & (unscored.loss(tracked) <= settings.tracking.warm_margin * frame.init_loss)
-        start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, frame.init)
+        tracked_loss = unscored.loss(tracked)
+        init, init_loss = frame.init, frame.init_loss
+        if frame.starts is not None:  # scored here, where the tracked start is in doubt
+            probe = unscored.loss(jax.tree.map(lambda x: x[0], frame.starts))
+            doubt = ~prev_ok | ~(tracked_loss <= settings.tracking.rescore_margin * probe)
+            init, init_loss = jax.lax.cond(frame.valid & jnp.isnan(init_loss) & doubt,
+                                           lambda: best_start(unscored, frame.starts), lambda: (init, init_loss))
+        # An initialisation left unscored (NaN) does not refuse the warm start.
+        warm = prev_ok & ~(tracked_loss > settings.tracking.warm_margin * init_loss)
+        start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, init)
 
         def run_solve(_):
             return solve_frame(start, problem, settings, warm)
@@ -373,7 +401,8 @@ def _fit_runs(mesh: MeshArrays, cameras: Camera, runs: FrameTargets, settings: F
     """``(L, C, ...)``: ``L`` lanes of ``C``-frame runs, vmapped over lanes.
 
     One lane is not vmapped: under ``vmap`` the ``lax.cond`` that skips invalid (padding,
-    no-finger) frames becomes a select that solves them too (measured 6× slower).
+    no-finger) frames becomes a select that solves them too (measured 6× slower), and the one
+    that skips a warm frame's start hypotheses scores them all.
     """
     if runs.valid.shape[0] == 1:
         out = _scan_run(mesh, cameras, jax.tree.map(lambda x: x[0], runs), settings)

@@ -5,8 +5,10 @@ and their image directions to the phalanx's 3D axis (:func:`autolabel.geometry.p
 where the views do not determine an axis, the hand and digit give a typical one
 (:func:`default_axis`). A phalanx's silhouettes barely tell its axis from the axis flipped,
 nor the nail side from the pad, so several hypotheses are built around that axis and its
-flip (:func:`hypotheses`), and one along the digit's typical axis, nail up, as well, every
-frame's all scored by the first fit stage's loss in one compiled call, and the best kept.
+flip (:func:`hypotheses`), and one along the digit's typical axis, nail up, as well
+(:func:`start_hypotheses`). They are scored by the first fit stage's loss, every frame's
+in one compiled call (:func:`geometric_init`), or left to the fit, which scores a frame's
+only where its warm start is in doubt (:attr:`autolabel.fit.FrameTargets.starts`).
 """
 
 from __future__ import annotations
@@ -19,14 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .conventions import VIEWS
-from .fit import FitSettings
+from .fit import FitSettings, best_start
 from .geometry import phalanx_axis, triangulate
 from .losses import FitProblem, ViewTargets
 from .meshes import MeshArrays
 from .rasterizer import Camera, Pose
 from .rig import Rig
 
-__all__ = ["InitSettings", "default_axis", "geometric_init", "hypotheses"]
+__all__ = ["InitSettings", "best_starts", "default_axis", "geometric_init", "hypotheses", "start_hypotheses"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,10 @@ class InitSettings:
     rolls : roll hypotheses (rad, about the finger axis, from nail-up). A phalanx's
         silhouettes barely tell nail from pad, and a nail-down hypothesis often scores as
         well as the truth; fingers that work a touch screen face it with the pad, so the
-        defaults keep the nail within ±60° of up.
+        defaults keep the nail within ±60° of up. The first roll's hypothesis along the
+        views' axis is a frame's first (:func:`start_hypotheses`): the one that a warm start
+        is checked against before the others are scored
+        (:attr:`~autolabel.fit.TrackingSettings.rescore_margin`).
     min_plane_angle_deg : the two views' planes through the tip and its image direction
         must meet at least at this angle for their intersection to be taken as the axis
         (3°: below that the axis swings with a pixel of noise).
@@ -58,7 +63,7 @@ class InitSettings:
         for, the CLI went from 11.37 to 10.79 frames/s (``benchmarks/bench_label.py``, 0.95×).
     """
 
-    rolls: tuple[float, ...] = (-np.pi / 3, 0.0, np.pi / 3)
+    rolls: tuple[float, ...] = (0.0, -np.pi / 3, np.pi / 3)
     min_plane_angle_deg: float = 3.0
     hover_mm: float = 15.0
     typical_axis: bool = True
@@ -95,19 +100,46 @@ def hypotheses(mesh_tip: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray, rolls
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _best_hypotheses(mesh: MeshArrays, cameras: Camera, views: ViewTargets, R, t, settings: FitSettings):
-    """Score hypotheses ``(N, K)`` of frames ``(N, ...)``; return each frame's best and its loss."""
-    poses = Pose.from_matrix(R, t)
+def best_starts(
+    mesh: MeshArrays, cameras: Camera, views: ViewTargets, starts: Pose, settings: FitSettings
+) -> tuple[Pose, jax.Array]:
+    """Return each frame's hypothesis of least first-stage loss ``(N,)`` among ``starts`` ``(N, K)``, and that loss.
+
+    ``views`` are the frames' stacked targets ``(N, V, ...)``; one compiled call.
+    """
     loss_settings = settings.stage_losses()[0]
+    return jax.vmap(lambda v, s: best_start(FitProblem(mesh, cameras, v, loss_settings, settings.silhouette), s))(
+        views, starts)
 
-    def frame(v, pose_k):
-        problem = FitProblem(mesh, cameras, v, loss_settings, settings.silhouette)
-        return jax.vmap(problem.loss)(pose_k)
 
-    scores = jax.vmap(frame)(views, poses)
-    best = jnp.argmin(jnp.where(jnp.isfinite(scores), scores, jnp.inf), axis=1)
-    pick = lambda x: jnp.take_along_axis(x, best.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]  # noqa: E731
-    return jax.tree.map(pick, poses), pick(scores)
+def start_hypotheses(
+    mesh: MeshArrays, rig: Rig, tips_uv: np.ndarray, axes_uv: np.ndarray, ok: np.ndarray, axis: np.ndarray,
+    settings: InitSettings = InitSettings(),
+) -> Pose:
+    """Return every frame's start hypotheses ``(N, K)``, unscored (arguments as :func:`geometric_init`).
+
+    A frame's first hypothesis lies along the views' axis at ``settings.rolls[0]``; its tip
+    vertex sits on the triangulated tip (frames whose tips do not triangulate hover over the
+    screen's centre).
+    """
+    cameras = [rig[v] for v in VIEWS]
+    mesh_tip = np.asarray(mesh.tip, np.float64)
+    fallback = rig.phone.screen_centre_mm + np.array([0.0, 0.0, settings.hover_mm])
+    Rs, ts = [], []
+    for i in range(len(ok)):
+        tip_mm, a = fallback, None
+        if ok[i]:
+            X, _ = triangulate(cameras, tips_uv[i])
+            if X is not None:
+                tip_mm = X
+                a = phalanx_axis(cameras, tips_uv[i], axes_uv[i], X, settings.min_plane_angle_deg)
+        R, t = hypotheses(mesh_tip, tip_mm, axis if a is None else a, settings.rolls)
+        if settings.typical_axis:  # every frame, for one compiled shape; nail up, not flipped
+            R2, t2 = hypotheses(mesh_tip, tip_mm, axis, (0.0,))
+            R, t = np.concatenate([R, R2[:1]]), np.concatenate([t, t2[:1]])
+        Rs.append(R)
+        ts.append(t)
+    return Pose.from_matrix(jnp.asarray(np.stack(Rs), jnp.float32), jnp.asarray(np.stack(ts), jnp.float32))
 
 
 def geometric_init(
@@ -128,23 +160,5 @@ def geometric_init(
     fit : the fit's settings (the hypotheses are scored with its first stage).
     settings : :class:`InitSettings`.
     """
-    cameras = [rig[v] for v in VIEWS]
-    mesh_tip = np.asarray(mesh.tip, np.float64)
-    fallback = rig.phone.screen_centre_mm + np.array([0.0, 0.0, settings.hover_mm])
-    Rs, ts = [], []
-    for i in range(len(ok)):
-        tip_mm, a = fallback, None
-        if ok[i]:
-            X, _ = triangulate(cameras, tips_uv[i])
-            if X is not None:
-                tip_mm = X
-                a = phalanx_axis(cameras, tips_uv[i], axes_uv[i], X, settings.min_plane_angle_deg)
-        R, t = hypotheses(mesh_tip, tip_mm, axis if a is None else a, settings.rolls)
-        if settings.typical_axis:  # every frame, for one compiled shape; nail up, not flipped
-            R2, t2 = hypotheses(mesh_tip, tip_mm, axis, (0.0,))
-            R, t = np.concatenate([R, R2[:1]]), np.concatenate([t, t2[:1]])
-        Rs.append(R)
-        ts.append(t)
-    R = jnp.asarray(np.stack(Rs), jnp.float32)
-    t = jnp.asarray(np.stack(ts), jnp.float32)
-    return _best_hypotheses(mesh, rig.stacked(VIEWS), views, R, t, fit)
+    starts = start_hypotheses(mesh, rig, tips_uv, axes_uv, ok, axis, settings)
+    return best_starts(mesh, rig.stacked(VIEWS), views, starts, fit)

@@ -19,7 +19,7 @@ import numpy as np
 from .conventions import VIEWS
 from .fit import FitSettings, FrameTargets
 from .geometry import triangulate
-from .init import InitSettings, default_axis, geometric_init
+from .init import InitSettings, best_starts, default_axis, start_hypotheses
 from .losses import TouchTarget, ViewTargets, touch_target, view_target_arrays
 from .meshes import Mesh, MeshArrays
 from .rig import Rig
@@ -117,12 +117,15 @@ def prepare_frame(
 
 def frame_targets(
     preps: Sequence[FramePrep], rig: Rig, hand: str, digit: str, mesh: MeshArrays,
-    fit: FitSettings = FitSettings(), init: InitSettings = InitSettings(),
+    fit: FitSettings = FitSettings(), init: InitSettings = InitSettings(), score: bool = True,
 ) -> FrameTargets:
     """Build the fit's inputs for a track of prepared frames ``(N,)``: targets, start poses, validity.
 
     The frames' touches (:attr:`FramePrep.touch_mm`) become targets where the loss weighs
-    them (``fit.loss.touch_per_mm2 > 0``).
+    them (``fit.loss.touch_per_mm2 > 0``). With ``score=False`` the start hypotheses are
+    left to :func:`~autolabel.fit.fit_sequence`, which scores those of the frames that need
+    them (:attr:`~autolabel.fit.FrameTargets.starts`); ``init`` is then every frame's first
+    hypothesis and ``init_loss`` NaN.
     """
     sil = fit.silhouette
     views = []
@@ -141,9 +144,12 @@ def frame_targets(
     ok = np.array([not p.reason for p in preps])
     tips_uv = np.stack([p.tips for p in preps])
     axes_uv = np.stack([p.axes for p in preps])
-    start, start_loss = geometric_init(mesh, rig, views, tips_uv, axes_uv, ok,
-                                       default_axis(hand, digit), fit, init)
+    starts = start_hypotheses(mesh, rig, tips_uv, axes_uv, ok, default_axis(hand, digit), init)
+    if score:
+        start, start_loss = best_starts(mesh, rig.stacked(VIEWS), views, starts, fit)
+    else:
+        start, start_loss = jax.tree.map(lambda x: x[:, 0], starts), jnp.full(len(preps), jnp.nan, jnp.float32)
     touch = None
     if fit.loss.touch_per_mm2 > 0:
         touch = TouchTarget(**jax.device_put(touch_target(np.stack([p.touch_mm for p in preps]))))
-    return FrameTargets(views, start, jnp.asarray(ok), start_loss, touch)
+    return FrameTargets(views, start, jnp.asarray(ok), start_loss, touch, None if score else starts)

@@ -119,9 +119,9 @@ def fit_frames(
     n = len(preps)
     per_call = (run_length or fs.tracking.restart_every) * lanes
     padded = preps + _padding(-n % per_call)
-    with times("targets"):  # waited for: the start poses' scoring is dispatched asynchronously
+    with times("targets"):  # the start hypotheses are scored in the fit, where needed
         frames = jax.block_until_ready(frame_targets(padded, rig, session.hand, session.digit, arrays, fs,
-                                                     settings.init))
+                                                     settings.init, score=False))
     cams = rig.stacked(VIEWS)
     with times("fit"):
         out = jax.block_until_ready(fit_sequence(arrays, cams, frames, fs, lanes=lanes, run_length=run_length))

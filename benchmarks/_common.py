@@ -40,7 +40,8 @@ def build_frames(truth, rig: Rig, mesh, mesh_arrays, settings: fit.FitSettings, 
         preps = [truth_prep(truth, i, rig, mesh, on_vertex=True) for i in range(len(truth.stems))]
     else:
         raise ValueError(f"source must be 'detected' or 'truth', got {source!r}")
-    frames = frame_targets(preps, rig, truth.hand, truth.digit, mesh_arrays, settings)
+    # As the labelling does: the start hypotheses are scored by the fit, where it needs them.
+    frames = frame_targets(preps, rig, truth.hand, truth.digit, mesh_arrays, settings, score=False)
     ok = np.array([not p.reason for p in preps])
     err = np.linalg.norm(np.stack([p.tips for p in preps]) - truth.tip_2d, axis=-1)
     return frames, ok, err

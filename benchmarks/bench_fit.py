@@ -18,6 +18,9 @@ weight map, matched target, runs of 16 frames):
 
 * solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
 * ``cold``: ``restart_every=1``, every frame from its geometric initialisation;
+* ``rescore=all``: ``rescore_margin=0``, every frame's start hypotheses scored (by default
+  a frame that follows a usable fit scores them only where its warm start is in doubt,
+  :class:`~autolabel.fit.TrackingSettings`); the fit's time includes the scoring;
 * ``one-stage``: ``beta_final=None``, the paper's tip term to the end;
 * ``w=tip``: ``LossSettings(weight="tip")``; ``binary``: ``LossSettings(target="binary")``;
 * ``no-care``: ``LossSettings(uncertain_beyond=None)``, the refined mask fitted everywhere
@@ -73,8 +76,8 @@ import _common as C  # noqa: E402
 TARGET_FPS = 30.0
 MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in n]  # usable: the best iterate
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
-VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "one-stage", "w=tip", "binary", "no-care", "no-prior",
-            "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
+VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "rescore=all", "one-stage", "w=tip", "binary", "no-care",
+            "no-prior", "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
             "faces=24", "tiles=all", "tol=0.06", "steps=8", "truth-tips")
 
 
@@ -88,6 +91,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "bfgs": (r(base, solver=r(base.solver, method="bfgs")), "detected"),
         "gd": (r(base, solver=r(base.solver, method="gd")), "detected"),
         "cold": (r(base, tracking=r(base.tracking, restart_every=1)), "detected"),
+        "rescore=all": (r(base, tracking=r(base.tracking, rescore_margin=0.0)), "detected"),
         "one-stage": (r(base, stages=r(base.stages, beta_final=None)), "detected"),
         "w=tip": (r(base, loss=r(base.loss, weight="tip")), "detected"),
         "binary": (r(base, loss=r(base.loss, target="binary")), "detected"),
@@ -183,7 +187,7 @@ def main(argv=None) -> int:
                 if key not in cache:
                     t0 = time.perf_counter()
                     frames, ok, tip_px_error = C.build_frames(truth, rig, mesh, ma, settings, source)
-                    jax.block_until_ready(frames.init.rotvec)
+                    jax.block_until_ready(frames.starts.rotvec)
                     cache[key] = (frames, ok, tip_px_error, (time.perf_counter() - t0) / n_frames)
                 frames, good, tip_px_error, prep_s = cache[key]
                 if name == "smoothed" and key in fitted:

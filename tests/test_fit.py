@@ -216,3 +216,31 @@ def test_reported_loss_is_the_final_stage_loss_at_the_pose(runs):
             expected = float(problem.loss(pose))
             got = float(r["out"].loss[i])
             assert abs(got - expected) <= 1e-3 * expected + 1e-3, (key, i, got, expected)
+
+
+def test_starts_left_to_the_fit_are_scored_where_the_warm_start_is_in_doubt(runs, tmp_path):
+    # A left thumb's track that jumps to a right thumb's frames (same mesh, same rig): the
+    # tracked start of the first right-thumb frame points the wrong way, so its hypotheses
+    # are scored and it starts cold. Where the track is sound, the frames start warm with
+    # the others unscored, and fit as when every frame's were scored ahead.
+    lt = runs[("left-thumb", "truth")]
+    truth, mesh, arrays, cams = lt["truth"], lt["mesh"], lt["arrays"], lt["cams"]
+    rig = load_rig(truth.path / "rig.json")
+    rt = synth.make_session(tmp_path / "rt", "right", "thumb", "tap", 4, rgb=False)
+    preps = [synth.truth_prep(truth, i, rig, mesh) for i in range(4)]
+    preps += [synth.truth_prep(rt, i, rig, mesh) for i in range(4)]
+    spliced = frame_targets(preps, rig, "left", "thumb", arrays, SETTINGS, score=False)
+    assert spliced.starts is not None and np.isnan(np.asarray(spliced.init_loss)).all()
+    out = jax.device_get(fit.fit_sequence(arrays, cams, spliced, SETTINGS))
+    assert np.array_equal(np.asarray(out.warm), [False, True, True, True, False, True, True, True])
+    tips = np.concatenate([truth.tip[:4], rt.tip[:4]])
+    R, t = np.asarray(out.pose.rotation, np.float64), np.asarray(out.pose.translation, np.float64)
+    err = np.linalg.norm(R @ np.asarray(mesh.tip, np.float64) + t - tips, axis=1)
+    assert err.max() <= 1.0, err.round(3)
+
+    lazy = [synth.truth_prep(truth, i, rig, mesh) for i in range(len(truth.stems))]
+    lazy = jax.device_get(fit.fit_sequence(arrays, cams, frame_targets(lazy, rig, "left", "thumb", arrays, SETTINGS,
+                                                                       score=False), SETTINGS))
+    ahead = lt["out"]
+    assert np.array_equal(np.asarray(lazy.warm), np.asarray(ahead.warm))
+    np.testing.assert_allclose(tip_error_mm(lazy.pose, truth, mesh), tip_error_mm(ahead.pose, truth, mesh), atol=1e-3)
