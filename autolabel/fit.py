@@ -369,11 +369,12 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
         unscored = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
         tracked_loss = unscored.loss(tracked)
         init, init_loss = frame.init, frame.init_loss
-        if frame.starts is not None:  # scored here, where the tracked start is in doubt
-            probe = unscored.loss(jax.tree.map(lambda x: x[0], frame.starts))
+        starts = frame.starts
+        if starts is not None:  # scored here, where the tracked start is in doubt
+            probe = unscored.loss(jax.tree.map(lambda x: x[0], starts))
             doubt = ~prev_ok | ~(tracked_loss <= settings.tracking.rescore_margin * probe)
             init, init_loss = jax.lax.cond(frame.valid & jnp.isnan(init_loss) & doubt,
-                                           lambda: best_start(unscored, frame.starts), lambda: (init, init_loss))
+                                           lambda: best_start(unscored, starts), lambda: (init, init_loss))
         # An initialisation left unscored (NaN) does not refuse the warm start.
         warm = prev_ok & ~(tracked_loss > settings.tracking.warm_margin * init_loss)
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, init)

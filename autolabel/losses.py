@@ -206,12 +206,6 @@ def view_target_arrays(
     if m.ndim != 2:
         raise ValueError(f"mask must be 2-D (H, W), got shape {m.shape}")
     H, W = m.shape
-    yy, xx = np.mgrid[0:H, 0:W]
-    care_full = np.ones((H, W), np.float32)
-    tip_ok = tip_uv is not None and bool(np.all(np.isfinite(tip_uv)))
-    if full_mask is not None and settings.uncertain_beyond is not None and tip_uv is not None and tip_ok:
-        far = np.hypot(xx - tip_uv[0], yy - tip_uv[1]) > settings.uncertain_beyond * theta_px
-        care_full[(np.asarray(full_mask) > 0) & far] = 0.0
     if origin is None or scale is None:
         origin, scale = choose_window(m > 0.5, window)
     s = int(scale)
@@ -219,20 +213,39 @@ def view_target_arrays(
     ox, oy = (int(round(o - (s - 1) / 2.0)) for o in np.asarray(origin, np.float64))
     origin = np.array([ox, oy], np.float64) + (s - 1) / 2.0
     n = window * s
+    # Work on the part of the view that holds the window and the mask with a margin: every
+    # array is 0 beyond it (the matched target's tail is below float precision past
+    # sqrt(60 σ) px), so this changes nothing but the cost.
+    margin = int(math.ceil(math.sqrt(60.0 * sigma))) + 2
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    x0, x1, y0, y1 = ox, ox + n, oy, oy + n
+    if len(rows):
+        x0, x1 = min(x0, cols[0] - margin), max(x1, cols[-1] + 1 + margin)
+        y0, y1 = min(y0, rows[0] - margin), max(y1, rows[-1] + 1 + margin)
+    x0, x1, y0, y1 = max(x0, 0), max(min(x1, W), 0), max(y0, 0), max(min(y1, H), 0)
+    x1, y1 = max(x1, x0), max(y1, y0)
+    m = m[y0:y1, x0:x1]
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    care_full = np.ones(m.shape, np.float32)
+    tip_ok = tip_uv is not None and bool(np.all(np.isfinite(tip_uv)))
+    if full_mask is not None and settings.uncertain_beyond is not None and tip_uv is not None and tip_ok:
+        far = np.hypot(xx - tip_uv[0], yy - tip_uv[1]) > settings.uncertain_beyond * theta_px
+        care_full[(np.asarray(full_mask)[y0:y1, x0:x1] > 0) & far] = 0.0
     pad = n + 2
     if settings.target == "matched":
         m = matched_target(m, sigma)
 
     def blocks(img, reduce):
-        b = np.pad(img, pad)[oy + pad : oy + pad + n, ox + pad : ox + pad + n]
+        b = np.pad(img, pad)[oy - y0 + pad : oy - y0 + pad + n, ox - x0 + pad : ox - x0 + pad + n]
         return reduce(b.reshape(window, s, window, s), axis=(1, 3))
 
     sampled = blocks(m, np.mean)
     care = blocks(care_full, np.min)
     # Column / row sums over the whole view (counted pixels), grouped by the samples' columns / rows.
     m = m * care_full
-    colsum = np.pad(m.sum(axis=0), pad)
-    rowsum = np.pad(m.sum(axis=1), pad)
+    colsum, rowsum = np.zeros(W + 2 * pad, np.float32), np.zeros(H + 2 * pad, np.float32)
+    colsum[x0 + pad : x1 + pad] = m.sum(axis=0)
+    rowsum[y0 + pad : y1 + pad] = m.sum(axis=1)
     col_t = colsum[ox + pad : ox + pad + n].reshape(window, s).sum(1)
     row_t = rowsum[oy + pad : oy + pad + n].reshape(window, s).sum(1)
     jj = origin[0] + s * np.arange(window)

@@ -187,7 +187,7 @@ def main(argv=None) -> int:
                 if key not in cache:
                     t0 = time.perf_counter()
                     frames, ok, tip_px_error = C.build_frames(truth, rig, mesh, ma, settings, source)
-                    jax.block_until_ready(frames.starts.rotvec)
+                    jax.block_until_ready(frames)
                     cache[key] = (frames, ok, tip_px_error, (time.perf_counter() - t0) / n_frames)
                 frames, good, tip_px_error, prep_s = cache[key]
                 if name == "smoothed" and key in fitted:
