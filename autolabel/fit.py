@@ -73,6 +73,17 @@ class SolverSettings:
     rtol, atol : optimistix's Cauchy tolerances on the step (rad, mm) and on the change of
         the residuals. 3e-2 stops a stage once a step moves the pose by less than ~2° and
         0.03 mm: on synthetic sessions that gave the tip errors of 1e-3 in half the steps.
+    residual_norm : how the Cauchy test measures the residuals' change between steps:
+        ``"max"`` (optimistix's default), every one of them within the tolerances;
+        ``"rms"``, their root mean square. The step is always measured by its largest
+        component. In float32 a few soft contour pixels of thousands keep changing by more
+        than 3 % after the tip has settled. On ``benchmarks/bench_fit.py``'s sessions
+        ``"rms"`` took 25 % (clean masks) and 28 % (noisy) fewer steps, every row's median
+        tip error within 0.05 mm (0.04 mm worse to 0.08 mm better), and labelling 32 raw
+        sessions accepted no more labels more than 5 mm off (58 against 60); but the
+        rotation, which silhouettes constrain least, is left less converged (clean left
+        thumb 1.7° → 3.2° median; with exact targets, 3.6° on a right index), so it is
+        not the default.
     learning_rate : gradient descent's step size.
     """
 
@@ -80,11 +91,14 @@ class SolverSettings:
     max_steps: int = 15
     rtol: float = 3e-2
     atol: float = 3e-2
+    residual_norm: str = "max"
     learning_rate: float = 1e-5
 
     def __post_init__(self):
         if self.method not in SOLVERS:
             raise SettingsError(f"solver method must be one of {SOLVERS}, got {self.method!r}")
+        if self.residual_norm not in ("rms", "max"):
+            raise SettingsError(f"residual_norm must be 'rms' or 'max', got {self.residual_norm!r}")
         if self.max_steps < 1:
             raise SettingsError(f"max_steps must be at least 1, got {self.max_steps}")
 
@@ -240,15 +254,31 @@ def _usable(code: jax.Array) -> jax.Array:
     return jnp.isin(code, jnp.asarray([RESULT_NAMES.index(n) for n in USABLE_RESULTS]))
 
 
+def _cauchy_norm(residual_norm: str):
+    """Return the norm that optimistix's Cauchy test applies to the step and to the residuals' change.
+
+    The step is the 6-vector of unknowns (the largest component counts); anything larger is
+    the residuals (``residual_norm``).
+    """
+    residuals = optx.rms_norm if residual_norm == "rms" else optx.max_norm
+
+    def norm(x) -> jax.Array:
+        size = sum(leaf.size for leaf in jax.tree.leaves(x))
+        return optx.max_norm(x) if size <= 6 else residuals(x)
+
+    return norm
+
+
 def _solver(settings: SolverSettings):
     cholesky = lx.Normal(lx.Cholesky())
+    norm = _cauchy_norm(settings.residual_norm)
     if settings.method == "lm":
-        return optx.LevenbergMarquardt(settings.rtol, settings.atol, linear_solver=cholesky)
+        return optx.LevenbergMarquardt(settings.rtol, settings.atol, norm=norm, linear_solver=cholesky)
     if settings.method == "gn":
-        return optx.GaussNewton(settings.rtol, settings.atol, linear_solver=cholesky)
+        return optx.GaussNewton(settings.rtol, settings.atol, norm=norm, linear_solver=cholesky)
     if settings.method == "bfgs":
-        return optx.BFGS(settings.rtol, settings.atol)
-    return optx.GradientDescent(settings.learning_rate, settings.rtol, settings.atol)
+        return optx.BFGS(settings.rtol, settings.atol, norm=norm)
+    return optx.GradientDescent(settings.learning_rate, settings.rtol, settings.atol, norm=norm)
 
 
 def _dense_jacobian(fn):

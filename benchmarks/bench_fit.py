@@ -37,6 +37,8 @@ weight map, matched target, runs of 16 frames):
   contour culling; by default only the 160 tiles nearest the contour are). One run (30
   frames, 4 combos): every error and step count identical; the default fitted 1.51×
   (clean) and 1.30× (noisy) as fast;
+* ``norm=rms``: ``residual_norm="rms"``, the RMS of the residuals' change within the
+  Cauchy tolerances (by default every residual's, optimistix's test);
 * ``tol=0.06``: looser Cauchy tolerances (default 3e-2); ``steps=8``: at most 8 steps a
   stage (default 15). Both trade accuracy for steps: on one run (30 frames, 4 combos)
   1.25–1.34× and 1.13–1.28× the fit rate, tip medians within 0.05 mm of the base on every
@@ -78,7 +80,7 @@ MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "rescore=all", "one-stage", "w=tip", "binary", "no-care",
             "no-prior", "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
-            "faces=24", "tiles=all", "tol=0.06", "steps=8", "truth-tips")
+            "faces=24", "tiles=all", "norm=rms", "tol=0.06", "steps=8", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
@@ -106,6 +108,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "faces=24": (r(base, silhouette=r(base.silhouette, faces_per_tile=24)), "detected"),
         "truth-tips": (base, "truth"),
         "tiles=all": (r(base, silhouette=r(base.silhouette, contour_tiles=base.silhouette.tiles)), "detected"),
+        "norm=rms": (r(base, solver=r(base.solver, residual_norm="rms")), "detected"),
         "tol=0.06": (r(base, solver=r(base.solver, rtol=0.06, atol=0.06)), "detected"),
         "steps=8": (r(base, solver=r(base.solver, max_steps=8)), "detected"),
     }

@@ -37,6 +37,11 @@ counted in the fit stage; the ``targets`` stage now waits for it: on that 128-fr
 targets 33–36 ms a frame and fit 48–52 (before: 8 and 74–79), tips 18, masks 4, measure 4.
 With that and one more start hypothesis (``InitSettings.typical_axis``), against 472a9b0
 (``--repeat 2``, defaults): 11.37 → 10.79 frames/s (0.95×; rounds 11.33–11.41 and 10.65–10.93).
+With the start hypotheses scored in the fit only where a warm start is in doubt
+(``TrackingSettings.rescore_margin``) and each view's targets built on the part of the view
+that holds the mask, against f8ce058 (``--repeat 2``, defaults): 11.90 → 15.33 frames/s
+(1.29×; rounds 11.72–12.09 and 14.84–15.83); in this process fit 57.5 ms a frame (65 %),
+tips 18.9, masks 4.4, measure 3.4, targets 2.8, write 1.3.
 """
 
 from __future__ import annotations

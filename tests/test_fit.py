@@ -177,9 +177,21 @@ def test_settings_reject_unknown_solver():
 
     with pytest.raises(SettingsError):
         fit.SolverSettings(method="adam")
+    with pytest.raises(SettingsError):
+        fit.SolverSettings(residual_norm="l1")
     assert len(fit.FitSettings(stages=fit.StageSettings(beta_final=None)).stage_losses()) == 1
     first, second = fit.FitSettings(stages=fit.StageSettings(beta_final=0.0)).stage_losses()
     assert second.beta == 0.0 and first.beta == fit.FitSettings().loss.beta
+
+
+def test_cauchy_test_measures_the_step_by_its_largest_component_and_the_residuals_by_rms():
+    step = jnp.array([0.0, 0.5, 0.0, 0.0, -2.0, 0.0])
+    residuals = jnp.zeros(100).at[7].set(10.0)
+    for name, expected in (("rms", 1.0), ("max", 10.0)):
+        norm = fit._cauchy_norm(name)
+        assert float(norm(step)) == 2.0
+        assert float(norm(residuals)) == pytest.approx(expected)
+        assert float(norm(jnp.asarray(-3.0))) == 3.0  # a minimiser's scalar loss
 
 
 def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
