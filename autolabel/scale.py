@@ -193,7 +193,9 @@ def _targets(frames: Sequence[ScaleFrame], rig: Rig, hand: str, digit: str, mesh
     for f in frames:
         preps.append(prepare_frame(f.stem, f.masks, rig, hand, digit, scaled, settings.tips, hints=f.hints))
         preps[-1].touch_mm = f.touch_mm
-    return frame_targets(preps, rig, hand, digit, MeshArrays.from_mesh(scaled), settings.fit, settings.init)
+    # The start poses come from the fits at the start scale: the hypotheses are not scored.
+    return frame_targets(preps, rig, hand, digit, MeshArrays.from_mesh(scaled), settings.fit, settings.init,
+                         score=False)
 
 
 @dataclass

@@ -3,8 +3,9 @@
 :func:`prepare_frame` is the front end of one frame: it says whether both views show a
 finger, and finds each view's 2D tip and distal-phalanx mask (:func:`autolabel.tips.detect_tips`).
 :func:`frame_targets` turns a track of prepared frames into :class:`~autolabel.fit.FrameTargets`:
-per-view targets on the fit's windows (:func:`autolabel.losses.prepare_view`) and a start
-pose per frame (:func:`autolabel.init.geometric_init`).
+per-view targets on the fit's windows (:func:`autolabel.losses.prepare_view`) and each
+frame's start hypotheses (:func:`autolabel.init.start_hypotheses`), scored here
+(:func:`autolabel.init.best_starts`) or left to the fit.
 """
 
 from __future__ import annotations
