@@ -41,7 +41,8 @@ With the start hypotheses scored in the fit only where a warm start is in doubt
 (``TrackingSettings.rescore_margin``) and each view's targets built on the part of the view
 that holds the mask, against f8ce058 (``--repeat 2``, defaults): 11.90 → 15.33 frames/s
 (1.29×; rounds 11.72–12.09 and 14.84–15.83); in this process fit 57.5 ms a frame (65 %),
-tips 18.9, masks 4.4, measure 3.4, targets 2.8, write 1.3.
+tips 18.9, masks 4.4, measure 3.4, targets 2.8, write 1.3. Without a baseline
+(``--jobs default,1``): 15.38 frames/s with the defaults, 7.93 with ``--jobs 1``.
 """
 
 from __future__ import annotations
