@@ -58,9 +58,9 @@ class InitSettings:
         On 16 raw synthetic sessions of a seed not used to choose it, the accepted labels
         more than 5 mm off went from 56 to 42 (masks of a network trained on 50) and from
         1 to 0 (built-in segmenter); on ``benchmarks/bench_raw.py``'s own 16, 20 → 20 (a
-        network's masks). Scoring one hypothesis more costs about 1/7 of the scoring
-        (``autolabel label``'s ``targets`` stage): with the start poses' scoring waited
-        for, the CLI went from 11.37 to 10.79 frames/s (``benchmarks/bench_label.py``, 0.95×).
+        network's masks). Scoring one hypothesis more costs about 1/7 of the scoring:
+        when every frame's were scored (then in ``autolabel label``'s ``targets`` stage),
+        the CLI went from 11.37 to 10.79 frames/s (``benchmarks/bench_label.py``, 0.95×).
     """
 
     rolls: tuple[float, ...] = (0.0, -np.pi / 3, np.pi / 3)
