@@ -18,10 +18,11 @@ only.
 ``TrackingSettings.restart_every`` frames, each frame starting from the previous frame's
 solution, or from its geometric initialisation when that scores a lower loss or the
 previous frame failed; a frame's start hypotheses can be left to the scan, which scores
-them only there (:attr:`FrameTargets.starts`). ``lanes`` runs go side by side under ``vmap``. Shapes are static
-(frames padded to whole runs), so a session compiles once. Failure is a value: every frame
-records its solver outcome (:data:`RESULT_NAMES`), its steps and whether its pose is usable;
-nothing raises inside the batch.
+them only where the warm start is in doubt (:attr:`FrameTargets.starts`). ``lanes`` runs
+go side by side under ``vmap``. Shapes are static (frames padded to whole runs), so a
+session compiles once. Failure is a value: every frame records its solver outcome
+(:data:`RESULT_NAMES`), its steps and whether its pose is usable; nothing raises inside the
+batch.
 """
 
 from __future__ import annotations
@@ -405,8 +406,9 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
             doubt = ~prev_ok | ~(tracked_loss <= settings.tracking.rescore_margin * probe)
             init, init_loss = jax.lax.cond(frame.valid & jnp.isnan(init_loss) & doubt,
                                            lambda: best_start(unscored, starts), lambda: (init, init_loss))
-        # An initialisation left unscored (NaN) does not refuse the warm start.
-        warm = prev_ok & ~(tracked_loss > settings.tracking.warm_margin * init_loss)
+        # An initialisation left unscored (NaN) does not refuse the warm start; a NaN tracked
+        # start's loss does, as before.
+        warm = prev_ok & (jnp.isnan(init_loss) | (tracked_loss <= settings.tracking.warm_margin * init_loss))
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, init)
 
         def run_solve(_):
