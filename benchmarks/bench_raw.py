@@ -59,6 +59,14 @@ sessions of another seed (``--seed 11``), not used to choose either: learned 72 
 523), self-trained 30 → 14 (507 → 479), built-in 1 → 1 (417 → 415); 0 no-finger frames
 accepted throughout. Then with ``InitSettings.typical_axis`` (labelled again): seed 11 learned
 56 → 42 (527 accepted), built-in 1 → 0 (415); the benchmark's own learned 20 → 20 (462).
+With the deeper U-Net (``NetworkSettings.channels`` ``(8, 16, 32, 64)``, 122 k parameters,
+against ``(8, 16, 32)``; 258 s to train, held-out IoU 0.85 → 0.91), all 16 sessions: learned
+IoU 0.63–0.98, 29–100 % accepted, median 0.20–2.46 mm, **20 → 2 labels > 5 mm** (489
+accepted, against 462; the cluttered sessions' medians 1.3–4.7 → 0.8–2.5 mm); on the seed-11
+sessions (the same model) 42 → 9 (532 against 527 accepted); but one round of self-training
+from it then accepted 35 labels > 5 mm (21 before), most in desk sessions near the tap, where
+the self-trained model's rear masks reach a few pixels below the tip (that session's own
+pseudo-masks there look right; the cause is not found).
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 

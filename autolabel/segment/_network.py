@@ -1,7 +1,7 @@
 """A small U-Net that segments the finger, the :class:`~autolabel.segment.Segmenter` around it, and its file.
 
 The paper fine-tunes BASNet on a few hundred hand-drawn masks. Here a U-Net (Ronneberger et
-al., MICCAI 2015) of about thirty thousand parameters plays that part, small enough to train
+al., MICCAI 2015) of about 120 thousand parameters plays that part, small enough to train
 on two CPU cores in minutes: per level two 3 × 3 convolutions with ReLU, then 2 × 2 max
 pooling; back up by bilinear 2× upsampling, concatenation with the encoder's features of
 that scale and two convolutions; a 1 × 1 convolution gives one logit per pixel.
@@ -68,12 +68,14 @@ class NetworkSettings:
         is 25–40 px wide in a 256² view about 15 px wide: enough for its outline, at a
         quarter of the pixels.
     channels : feature channels per level, finest first; ``len(channels) - 1`` poolings.
-        ``(8, 16, 32)`` has about 30 k parameters and a receptive field of about 40 px at
-        ``input_size``, wider than the finger.
+        ``(8, 16, 32, 64)`` has 122 k parameters and a receptive field of about 96 px at
+        ``input_size``, most of the view. ``(8, 16, 32)`` (30 k parameters, ~44 px) trains
+        as fast, but on raw sessions its masks stopped short of the tip over skin-toned app
+        content more often, and the fit followed them (``benchmarks/bench_raw.py``).
     """
 
     input_size: int = 128
-    channels: tuple[int, ...] = (8, 16, 32)
+    channels: tuple[int, ...] = (8, 16, 32, 64)
 
     def __post_init__(self):
         if len(self.channels) < 2 or any(c < 1 for c in self.channels):
