@@ -15,24 +15,26 @@ view image, at the segmenter's batch size.
 
 Run: ``python benchmarks/bench_segmenter.py [--masks 25,50,100,350] [--steps N] [--out DIR]``.
 
-Measured (2026-12-16, 2-core CPU, 600 steps of 16, pool of 376 masks; mean / p10 IoU on the
-test sessions, then with new screen content):
+Measured (2026-12-16, 2-core CPU, 600 steps of 16, pool of 376 masks, the default U-Net
+``(8, 16, 32, 64)``; mean / p10 IoU on the test sessions, then with new screen content):
 
 =================  =======  ===========  =================  =====================
 segmenter          train s  test         test, new screen   outline unrefined
 =================  =======  ===========  =================  =====================
 background/skin    –        0.964/0.951  0.510/0.000        –
-U-Net, 25 masks    294      0.946/0.916  0.942/0.915        0.957/0.940, 0.948
-U-Net, 50 masks    242      0.943/0.912  0.940/0.908        0.960/0.944, 0.951
-U-Net, 100 masks   272      0.944/0.912  0.940/0.910        0.958/0.943, 0.948
-U-Net, 350 masks   255      0.941/0.910  0.934/0.907        0.960/0.943, 0.947
+U-Net, 25 masks    258      0.946/0.916  0.939/0.907        0.958/0.946, 0.946
+U-Net, 50 masks    251      0.947/0.911  0.942/0.904        0.961/0.947, 0.954
+U-Net, 100 masks   246      0.945/0.911  0.942/0.910        0.961/0.950, 0.952
+U-Net, 350 masks   243      0.945/0.912  0.938/0.910        0.964/0.950, 0.953
 =================  =======  ===========  =================  =====================
 
 The network's IoU hardly depends on the number of masks past 25 here (one synthetic finger
-model); the refined outline scores 0.01–0.02 lower on these views (its inward bias,
-:func:`autolabel.segment.refine_boundary`), while on raw sessions it brings the labels 2–4×
-closer (``benchmarks/bench_raw.py``). Inference: 167 view images/s as predicted, 52 with the
-outline refined (GrabCut, ~13 ms a view), at any batch size.
+model), nor on its depth: the ``(8, 16, 32)`` network's means were within 0.005 of these on every
+row (0.941–0.946 test, 0.934–0.942 new screen), although on raw sessions the deeper one
+accepts far fewer wrong labels (``benchmarks/bench_raw.py``). The refined outline scores
+0.01–0.02 lower on these views (its inward bias, :func:`autolabel.segment.refine_boundary`),
+while on raw sessions it brings the labels 2–4× closer. Inference: 182 view images/s as
+predicted, 62–76 with the outline refined (GrabCut, ~13 ms a view), at batch sizes 1–32.
 """
 
 from __future__ import annotations
