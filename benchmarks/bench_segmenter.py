@@ -29,9 +29,9 @@ U-Net, 350 masks   243      0.945/0.912  0.938/0.910        0.964/0.950, 0.953
 =================  =======  ===========  =================  =====================
 
 The network's IoU hardly depends on the number of masks past 25 here (one synthetic finger
-model), nor on its depth: the ``(8, 16, 32)`` network's means were within 0.005 of these on every
-row (0.941–0.946 test, 0.934–0.942 new screen), although on raw sessions the deeper one
-accepts far fewer wrong labels (``benchmarks/bench_raw.py``). The refined outline scores
+model), nor on its depth: the ``(8, 16, 32)`` network's means were within 0.005 of these on
+every row (0.941–0.946 test, 0.934–0.942 new screen), although on raw sessions the deeper
+one accepts far fewer wrong labels (``benchmarks/bench_raw.py``). The refined outline scores
 0.01–0.02 lower on these views (its inward bias, :func:`autolabel.segment.refine_boundary`),
 while on raw sessions it brings the labels 2–4× closer. Inference: 182 view images/s as
 predicted, 62–76 with the outline refined (GrabCut, ~13 ms a view), at batch sizes 1–32.
