@@ -400,15 +400,17 @@ def _scan_run(mesh: MeshArrays, cameras: Camera, run: FrameTargets, settings: Fi
         unscored = FitProblem(mesh, cameras, frame.views, first_loss, settings.silhouette)
         tracked_loss = unscored.loss(tracked)
         init, init_loss = frame.init, frame.init_loss
+        left_unscored = jnp.asarray(False)
         starts = frame.starts
         if starts is not None:  # scored here, where the tracked start is in doubt
             probe = unscored.loss(jax.tree.map(lambda x: x[0], starts))
             doubt = ~prev_ok | ~(tracked_loss <= settings.tracking.rescore_margin * probe)
-            init, init_loss = jax.lax.cond(frame.valid & jnp.isnan(init_loss) & doubt,
-                                           lambda: best_start(unscored, starts), lambda: (init, init_loss))
-        # An initialisation left unscored (NaN) does not refuse the warm start; a NaN tracked
-        # start's loss does, as before.
-        warm = prev_ok & (jnp.isnan(init_loss) | (tracked_loss <= settings.tracking.warm_margin * init_loss))
+            score = frame.valid & jnp.isnan(init_loss) & doubt
+            left_unscored = jnp.isnan(init_loss) & ~score
+            init, init_loss = jax.lax.cond(score, lambda: best_start(unscored, starts), lambda: (init, init_loss))
+        # An initialisation left unscored does not refuse the warm start; a NaN loss of the
+        # tracked start, or of every scored hypothesis, does, as before.
+        warm = prev_ok & (left_unscored | (tracked_loss <= settings.tracking.warm_margin * init_loss))
         start = jax.tree.map(lambda a, b: jnp.where(warm, a, b), tracked, init)
 
         def run_solve(_):
