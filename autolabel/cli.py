@@ -160,18 +160,25 @@ def _add_refine_px(parser) -> None:
 
 def cmd_segment_self_train(args) -> int:
     """Run ``autolabel segment self-train``: train a segmenter on the sessions' own good labels."""
-    from .segment import load_segmenter, save_segmenter
+    import dataclasses
+
+    from .segment import load_samples, load_segmenter, save_segmenter
     from .selftrain import SelfTrainSettings, self_train
 
     out = _model_out(args)
-    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args))
+    tune = SelfTrainSettings().tune
+    tune = tune if args.steps is None else dataclasses.replace(tune, steps=args.steps)
+    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args), tune=tune)
     start = load_segmenter(args.segmenter) if args.segmenter else None
+    masks = load_samples(args.masks, max_masks=args.max_masks) if args.masks else ()
     work = Path(args.work) if args.work else out.with_name(out.stem + "-rounds")
-    model, rounds = self_train(args.sessions, work, start, settings, seed=args.seed, progress=not args.quiet)
+    model, rounds = self_train(args.sessions, work, start, settings, seed=args.seed, progress=not args.quiet,
+                               masks=masks)
     save_segmenter(model, out)
     for k, r in enumerate(rounds):
-        print(f"round {k}: {r.accepted} of {r.frames} frames accepted, {r.samples} pseudo-masks, "
-              f"held-out IoU {r.holdout_iou:.3f}, {r.seconds:.0f} s ({r.dataset})")
+        how = "fine-tuned" if r.fine_tuned else "trained"
+        print(f"round {k}: {r.accepted} of {r.frames} frames accepted; {how} on {r.samples} pseudo-masks "
+              f"and {r.masks} true masks, held-out IoU {r.holdout_iou:.3f}, {r.seconds:.0f} s ({r.dataset})")
     print(f"wrote {out}")
     return 0
 
@@ -379,14 +386,21 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Each round labels the sessions (with the built-in segmenter, or --segmenter, "
                                    "then the last round's model), renders the fitted meshes of the accepted frames "
                                    "whose silhouettes agree with the masks (IoU >= --min-iou in both views) as "
-                                   "pseudo-masks, and trains a segmenter on them. Writes MODEL and each round's "
+                                   "pseudo-masks, and trains a segmenter on them and the --masks sessions' masks "
+                                   "(a round that starts from a model fine-tunes it). Writes MODEL and each round's "
                                    "dataset (WORK/round<k>.parquet).")
     t.add_argument("sessions", nargs="+", help="session folders")
     t.add_argument("--out", required=True, help="model file to write (MODEL.npz)")
     t.add_argument("--segmenter", metavar="MODEL", help="the first round's segmenter (default: the built-in one)")
+    t.add_argument("--masks", nargs="+", metavar="SESSION",
+                   help="sessions with masks/ trained on in every round beside the pseudo-masks (for --segmenter: "
+                        "those it was trained on; they keep it from learning the fits' mistakes)")
+    t.add_argument("--max-masks", type=int, metavar="K",
+                   help="at most K of the --masks masks, evenly spread (as 'segment train --max-masks')")
     t.add_argument("--rounds", type=int, default=1, help="label-and-train rounds")
     t.add_argument("--min-iou", type=float, default=0.75, help="silhouette agreement a pseudo-mask needs")
-    t.add_argument("--steps", type=int, help="optimiser steps per round (default: TrainSettings.steps)")
+    t.add_argument("--steps", type=int, help="optimiser steps per round (default: TrainSettings.steps, or "
+                   "SelfTrainSettings.tune.steps where a round fine-tunes a model)")
     t.add_argument("--work", help="folder for the rounds' datasets (default: next to --out)")
     t.add_argument("--seed", type=int, default=0, help="training seed (round k uses seed + k)")
     t.add_argument("--force", action="store_true", help="overwrite --out")

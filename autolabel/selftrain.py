@@ -5,12 +5,15 @@ model); keep the frames whose labels passed every check with high silhouette agr
 both views; make pseudo-masks from them — the fitted mesh's silhouette where the finger was
 fitted (the distal phalanx, cut out by the tip's disc), the segmenter's own mask elsewhere
 (the rest of the finger, which the fit does not explain); train a segmenter on those
-pseudo-masks. The next round labels with it. Every step is seeded: the same sessions and
-settings give the same model.
+pseudo-masks, beside any true masks given. A round that starts from a network fine-tunes it
+rather than training anew: trained from scratch on its pseudo-masks, a model learns the
+fits' own mistakes unchecked (``benchmarks/bench_raw.py``'s figures). The next round
+labels with it. Every step is seeded: the same sessions and settings give the same model.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,13 +44,20 @@ class SelfTrainSettings:
     min_iou : a frame becomes a pseudo-mask only where its fitted silhouette agrees with the
         refined mask at least this well in both views (beyond being accepted).
     max_frames : at most this many frames per session (evenly spread), bounding training time.
-    train : the segmenter's training.
+    train : the training of a round without a network to start from (the built-in
+        segmenter's round): from random weights.
+    tune : the training of a round that starts from a network (a given model, or the last
+        round's): its weights fine-tuned, its architecture kept (``tune.network`` is not
+        used). Half the steps at a third of the rate. On ``bench_raw``'s 16 sessions, from
+        its 50-mask model (which accepted 2 labels more than 5 mm off): trained anew on the
+        round's pseudo-masks, 35; fine-tuned on them, 6 (5 with the model's 50 masks beside).
     """
 
     rounds: int = 1
     min_iou: float = 0.75
     max_frames: int = 350
     train: TrainSettings = TrainSettings()
+    tune: TrainSettings = TrainSettings(steps=300, learning_rate=3e-3)
 
     def __post_init__(self):
         if self.rounds < 1 or self.max_frames < 1:
@@ -58,12 +68,24 @@ class SelfTrainSettings:
 
 @dataclass(frozen=True)
 class RoundReport:
-    """One round: its dataset, how many frames were accepted and taken, and the training's report."""
+    """One round of :func:`self_train`.
+
+    Attributes
+    ----------
+    dataset : the round's labelled dataset.
+    accepted, frames : its accepted frames, of all.
+    samples, masks : the pseudo-masks and the true masks it trained on.
+    fine_tuned : whether it fine-tuned a network (else trained one from random weights).
+    holdout_iou : the training's hold-out IoU.
+    seconds : the round's wall time.
+    """
 
     dataset: Path
     accepted: int
     frames: int
     samples: int
+    masks: int
+    fine_tuned: bool
     holdout_iou: float
     seconds: float
 
@@ -112,7 +134,7 @@ def pseudo_masks(dataset, segmenter: Callable | None = None, settings: SelfTrain
 def self_train(
     sessions: Sequence, work_dir, segmenter: Callable | None = None, settings: SelfTrainSettings = SelfTrainSettings(),
     label_settings: LabelSettings = LabelSettings(), run: RunSettings = RunSettings(), seed: int = 0,
-    progress: bool = False,
+    progress: bool = False, masks: Sequence[Sample] = (),
 ) -> tuple[NetworkSegmenter, list[RoundReport]]:
     """Train a segmenter on the sessions' own good labels, ``settings.rounds`` times (module docstring).
 
@@ -120,10 +142,15 @@ def self_train(
     ----------
     sessions : session folders without ``masks/`` (a session with masks is labelled with them).
     work_dir : where each round's dataset goes (``round<k>.parquet``; replaced).
-    segmenter : the first round's segmenter (default the built-in one).
+    segmenter : the first round's segmenter (default the built-in one). A
+        :class:`~autolabel.segment.NetworkSegmenter` is fine-tuned (``settings.tune``).
     settings, label_settings, run : self-training, labelling, and execution settings.
     seed : seeds the training (round ``k`` trains with ``seed + k``).
     progress : print the labelling's progress.
+    masks : true masks trained on in every round beside the pseudo-masks
+        (:func:`~autolabel.segment.load_samples`); for a given model, those it learned from.
+        They anchor the training: on ``bench_raw``'s sessions, labels more than 5 mm off
+        accepted went from 35 to 20 trained anew with them, and from 6 to 5 fine-tuned.
 
     Returns
     -------
@@ -149,9 +176,11 @@ def self_train(
         if not samples:
             raise SessionError(f"{out}: round {k} accepted no frame good enough to learn from "
                                f"(IoU ≥ {settings.min_iou} in both views): give some masks to start from")
-        model, report = train_segmenter(samples, settings.train, seed + k)
-        reports.append(RoundReport(out, rep.accepted, rep.frames, len(samples), report.holdout_iou,
-                                   time.perf_counter() - t0))
+        start = current if isinstance(current, NetworkSegmenter) else None
+        train = settings.train if start is None else dataclasses.replace(settings.tune, network=start.settings)
+        model, report = train_segmenter([*samples, *masks], train, seed + k, start=start)
+        reports.append(RoundReport(out, rep.accepted, rep.frames, len(samples), len(masks), start is not None,
+                                   report.holdout_iou, time.perf_counter() - t0))
         current = model
     assert isinstance(current, NetworkSegmenter)
     return current, reports

@@ -16,8 +16,9 @@ hands, thumb and index. All sessions are labelled together with
   sessions (other seeds, the drag motion, every hand and digit, in ``--train-scenes``, by
   default the benchmark's scenes: a user trains on masks of their own setup);
 - ``self-trained``: one round of :func:`autolabel.selftrain.self_train` from the learned
-  model on the benchmark's own sessions (their good labels become pseudo-masks; no true
-  mask), then labelled again.
+  model on the benchmark's own sessions (their good labels become pseudo-masks, no true
+  mask of them), fine-tuning it on those beside the true masks it was trained on; then
+  labelled again.
 
 Columns: the segmenter's mask IoU against the true full-finger masks (finger frames, both
 views), the share of finger frames accepted, the accepted labels' tip error (median, p95),
@@ -66,7 +67,16 @@ accepted, against 462; the cluttered sessions' medians 1.3–4.7 → 0.8–2.5 m
 sessions (the same model) 42 → 9 (532 against 527 accepted); but one round of self-training
 from it then accepted 35 labels > 5 mm (21 before), most in desk sessions near the tap, where
 the self-trained model's rear masks reach a few pixels below the tip (that session's own
-pseudo-masks there look right; the cause is not found).
+pseudo-masks there look right; the cause is not found). A round now fine-tunes the learned
+model (``SelfTrainSettings.tune``, 300 steps at a third of the rate) on its 950 pseudo-masks
+beside the 50 true masks, instead of training a new one: self-trained **35 → 5 labels > 5 mm**
+(551 accepted, against 580; the learned model's 489 and 2), mask IoU up on 11 of 16 sessions
+and within 0.001 on the rest (cluttered 0.63–0.76 → 0.66–0.80), median 0.28–1.58 mm; 262 s
+for the round. Measured outside the benchmark on the same sessions: fine-tuned on the
+pseudo-masks alone 6 labels > 5 mm (556 accepted); trained anew with the 50 masks beside 20
+(553); on the seed-11 sessions, fine-tuned from the same model with its masks, 9 → 5 (532 →
+541 accepted). Pseudo-masks with the rest of the finger left out of the loss (only the
+fitted phalanx and the background known) did no better: 8 (554) and 15 (563) on seed 11.
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
@@ -238,16 +248,17 @@ def main(argv=None) -> int:
         if "self-trained" in wanted:
             t1 = time.perf_counter()
             try:
-                tuned, rounds = self_train([t.path for t in truths.values()], tmp / "self",
-                                           segmenter=model, settings=SelfTrainSettings(train=train), seed=args.seed)
+                tuned, rounds = self_train([t.path for t in truths.values()], tmp / "self", segmenter=model,
+                                           settings=SelfTrainSettings(train=train), seed=args.seed, masks=samples)
             except SessionError as e:
                 print(f"\nself-training: {e}")
                 return 1
             if args.keep:
                 save_segmenter(tuned, tmp / "selftrained.model")
             r = rounds[0]
-            print(f"\nself-training round: {r.accepted} of {r.frames} frames accepted with the learned model, "
-                  f"{r.samples} pseudo-masks, held-out IoU {r.holdout_iou:.3f}, {time.perf_counter() - t1:.0f} s")
+            print(f"\nself-training round: {r.accepted} of {r.frames} frames accepted with the learned model; "
+                  f"fine-tuned on {r.samples} pseudo-masks and {r.masks} true masks, held-out IoU "
+                  f"{r.holdout_iou:.3f}, {time.perf_counter() - t1:.0f} s")
             print_rows("after one round of self-training", _pass(truths, tmp / "selftrained.parquet", tuned))
     if not args.keep:
         shutil.rmtree(tmp, ignore_errors=True)

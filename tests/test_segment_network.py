@@ -307,6 +307,22 @@ def test_training_beats_trivial_predictors_on_held_out_frames(trained, samples):
     assert report.losses[-1] < 0.6 * report.losses[0]
 
 
+def test_fine_tuning_starts_from_the_given_model(trained, samples, tmp_path):
+    model, report = trained
+    tune = dataclasses.replace(SMALL, steps=3, learning_rate=1e-3, warmup_steps=1)
+    tuned, tuned_report = train_segmenter(samples, tune, seed=1, start=model)
+    fresh, fresh_report = train_segmenter(samples, tune, seed=1)
+    # Its first loss is about where the given model's training ended, far below a fresh start's.
+    assert tuned_report.losses[0] < 0.7 * fresh_report.losses[0]
+    assert tuned_report.holdout_iou > 0.6 > fresh_report.holdout_iou
+    assert tuned.training["fine_tuned_from"]["seed"] == model.training["seed"] == 0
+    assert fresh.training["fine_tuned_from"] is None
+    save_segmenter(tuned, tmp_path / "tuned.npz")
+    assert load_segmenter(tmp_path / "tuned.npz").training["fine_tuned_from"] == tuned.training["fine_tuned_from"]
+    with pytest.raises(ModelError, match="fine-tune"):
+        train_segmenter(samples, dataclasses.replace(tune, network=NetworkSettings(64, (4, 8))), start=model)
+
+
 def test_holdout_keeps_a_frames_views_together_in_contiguous_runs(samples):
     train, hold = holdout_split(samples, 0.25, 4)
     held = sorted({samples[i].stem for i in hold})

@@ -18,7 +18,7 @@ from autolabel.conventions import VIEWS
 from autolabel.datasets import load
 from autolabel.errors import SessionError, SettingsError
 from autolabel.label import label_sessions
-from autolabel.segment import NetworkSegmenter, NetworkSettings, TrainSettings, mask_iou
+from autolabel.segment import NetworkSegmenter, NetworkSettings, TrainSettings, mask_iou, train_segmenter
 from autolabel.selftrain import SelfTrainSettings, pseudo_masks, self_train
 
 pytestmark = pytest.mark.slow
@@ -62,19 +62,36 @@ def test_self_train_round(labelled, tmp_path):
     assert isinstance(model, NetworkSegmenter) and len(rounds) == 1
     r = rounds[0]
     assert r.dataset == tmp_path / "work" / "round0.parquet" and r.dataset.exists()
-    assert 0 < r.accepted <= r.frames == len(truth.stems)
+    assert 0 < r.accepted <= r.frames == len(truth.stems) and not r.fine_tuned and r.masks == 0
     assert r.samples == len(pseudo_masks(r.dataset))
     with pytest.raises(SessionError, match="round0.parquet"):
         self_train([truth.path], tmp_path / "none", settings=SelfTrainSettings(min_iou=1.0, train=TINY))
 
 
+def test_a_round_from_a_model_fine_tunes_it_beside_the_true_masks(labelled, tmp_path):
+    truth, out = labelled
+    masks = pseudo_masks(out)  # stand-ins for true masks: the round must count and train on them
+    small = TrainSettings(network=NetworkSettings(64, (8, 16)), steps=40, batch=8, warmup_steps=5, holdout=0)
+    start, _ = train_segmenter(masks, small, seed=0)
+    tune = dataclasses.replace(SelfTrainSettings().tune, steps=2, batch=4)
+    model, rounds = self_train([truth.path], tmp_path / "work", start, SelfTrainSettings(tune=tune), masks=masks)
+    r = rounds[0]
+    assert r.fine_tuned and r.masks == len(masks) and r.samples > 0
+    assert model.settings == start.settings  # the start's architecture, not tune.network's
+    assert model.training["fine_tuned_from"] == start.training
+    assert model.training["n_masks"] + model.training["n_holdout_masks"] == r.samples + r.masks
+    assert model.training["settings"]["steps"] == 2
+
+
 def test_self_train_command(labelled, tmp_path, capsys):
     truth, _ = labelled
     model = tmp_path / "model.npz"
-    argv = ["segment", "self-train", str(truth.path), "--out", str(model), "--steps", "2", "--quiet"]
+    masked = synth.make_session(tmp_path / "masked", "right", "index", "tap", 4, rgb=True, seed=0)
+    argv = ["segment", "self-train", str(truth.path), "--out", str(model), "--steps", "2", "--quiet",
+            "--masks", str(masked.path), "--max-masks", "6"]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert model.exists() and "round 0:" in out and "pseudo-masks" in out
+    assert model.exists() and "round 0:" in out and "trained on" in out and "pseudo-masks and 6 true masks" in out
     assert (tmp_path / "model-rounds" / "round0.parquet").exists()
     assert main(argv) == 1 and "exists already" in capsys.readouterr().err  # no silent overwrite
     with pytest.raises(SettingsError, match="min_iou"):

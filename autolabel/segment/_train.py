@@ -33,7 +33,7 @@ import optax
 from jaxtyping import Array, Float, UInt8
 
 from ..conventions import VIEWS
-from ..errors import MaskError, SessionError, SettingsError
+from ..errors import MaskError, ModelError, SessionError, SettingsError
 from ..io import list_images, read_rgb
 from ..settings import to_dict
 from ._masks import load_masks
@@ -426,8 +426,10 @@ def mask_iou(pred: np.ndarray, truth: np.ndarray) -> float:
     return 1.0 if union == 0 else np.count_nonzero(pred & truth) / union
 
 
-def train_segmenter(samples: Sequence[Sample], settings: TrainSettings = TrainSettings(), seed: int = 0,
-                    progress: bool = False) -> tuple[NetworkSegmenter, TrainReport]:
+def train_segmenter(
+    samples: Sequence[Sample], settings: TrainSettings = TrainSettings(), seed: int = 0, progress: bool = False,
+    start: NetworkSegmenter | None = None,
+) -> tuple[NetworkSegmenter, TrainReport]:
     """Train a U-Net segmenter on masked view images.
 
     Minimises :func:`segmentation_loss` with Adam (optax; warm-up and cosine decay,
@@ -443,19 +445,27 @@ def train_segmenter(samples: Sequence[Sample], settings: TrainSettings = TrainSe
         ``numpy.random.default_rng([seed, step])``): the same samples, settings and seed
         give bit-identical weights.
     progress : print the loss now and then to stderr.
+    start : a trained segmenter to fine-tune: its weights are the start instead of random
+        ones. Its architecture must be ``settings.network`` and it must know the samples' views.
 
     Returns
     -------
     ``(segmenter, report)``; the segmenter's ``training`` record holds the settings, seed,
-    numbers of masks, sessions and hold-out IoU.
+    numbers of masks, sessions and hold-out IoU, and the start's own record where it was fine-tuned.
     """
     if not samples:
         raise SessionError("no samples to train a segmenter on")
     views = tuple(v for v in VIEWS if any(s.view == v for s in samples))
     views += tuple(sorted({s.view for s in samples} - set(views)))
+    if start is not None:
+        if start.settings != settings.network or not set(views) <= set(start.views):
+            raise ModelError(f"cannot fine-tune a {start.settings} network knowing the views {list(start.views)} "
+                             f"as a {settings.network} one on the views {list(views)}")
+        views = start.views
     train, hold = holdout_split(samples, settings.holdout, settings.holdout_run)
     size = settings.network.input_size
-    net = UNet(3 + len(views), settings.network.channels, key=jax.random.PRNGKey(seed))
+    net = start.net if start is not None else UNet(3 + len(views), settings.network.channels,
+                                                    key=jax.random.PRNGKey(seed))
     opt_state = _optimiser(settings.clip_norm).init(eqx.filter(net, eqx.is_array))
     eye = np.eye(len(views), dtype=np.float32)
     dice_weight = jnp.float32(settings.dice_weight)
@@ -484,6 +494,7 @@ def train_segmenter(samples: Sequence[Sample], settings: TrainSettings = TrainSe
         "settings": to_dict(settings), "seed": int(seed), "n_masks": len(train), "n_holdout_masks": n_hold,
         "sessions": sorted({s.session for s in samples}), "holdout_iou": iou if n_hold else None,
         "holdout_iou_by_view": by_view, "seconds": round(seconds, 1),
+        "fine_tuned_from": None if start is None else dict(start.training),
     }
     report = TrainReport(len(train), n_hold, iou, by_view, tuple(float(x) for x in losses), seconds)
     return dataclasses.replace(model, training=record), report
