@@ -112,13 +112,14 @@ def _model_out(args) -> Path:
     return out
 
 
-def _train_settings(args):
-    """Return the segmenter's training settings, with ``--steps`` where given."""
+def _train_settings(args, base=None):
+    """Return ``base`` (default ``TrainSettings()``), with ``--steps`` where given."""
     import dataclasses
 
     from .segment import TrainSettings
 
-    return TrainSettings() if args.steps is None else dataclasses.replace(TrainSettings(), steps=args.steps)
+    base = TrainSettings() if base is None else base
+    return base if args.steps is None else dataclasses.replace(base, steps=args.steps)
 
 
 def cmd_segment_train(args) -> int:
@@ -160,15 +161,12 @@ def _add_refine_px(parser) -> None:
 
 def cmd_segment_self_train(args) -> int:
     """Run ``autolabel segment self-train``: train a segmenter on the sessions' own good labels."""
-    import dataclasses
-
     from .segment import load_samples, load_segmenter, save_segmenter
     from .selftrain import SelfTrainSettings, self_train
 
     out = _model_out(args)
-    tune = SelfTrainSettings().tune
-    tune = tune if args.steps is None else dataclasses.replace(tune, steps=args.steps)
-    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args), tune=tune)
+    settings = SelfTrainSettings(rounds=args.rounds, min_iou=args.min_iou, train=_train_settings(args),
+                                 tune=_train_settings(args, SelfTrainSettings().tune))
     start = load_segmenter(args.segmenter) if args.segmenter else None
     masks = load_samples(args.masks, max_masks=args.max_masks) if args.masks else ()
     work = Path(args.work) if args.work else out.with_name(out.stem + "-rounds")

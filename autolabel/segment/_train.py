@@ -441,9 +441,9 @@ def train_segmenter(
     ----------
     samples : the training data (:func:`load_samples`).
     settings : what decides the model.
-    seed : the initial weights' PRNG key and the augmentation's generator (per step,
-        ``numpy.random.default_rng([seed, step])``): the same samples, settings and seed
-        give bit-identical weights.
+    seed : the initial weights' PRNG key (unless ``start``) and the augmentation's generator
+        (per step, ``numpy.random.default_rng([seed, step])``): the same samples, settings and
+        seed give bit-identical weights.
     progress : print the loss now and then to stderr.
     start : a trained segmenter to fine-tune: its weights are the start instead of random
         ones. Its architecture must be ``settings.network`` and it must know the samples' views.
