@@ -131,7 +131,8 @@ def cmd_segment_train(args) -> int:
     model, rep = train_segmenter(samples, settings, seed=args.seed, progress=not args.quiet)
     save_segmenter(model, out)
     views = ", ".join(f"{v} {iou:.3f}" for v, iou in rep.holdout_iou_by_view.items())
-    held = (f"held-out IoU {rep.holdout_iou:.3f} over {rep.n_holdout} masks ({views})" if rep.n_holdout
+    held = (f"held-out IoU {rep.holdout_iou:.3f} over {rep.n_holdout - rep.holdout_empty} masks with a finger "
+            f"({views}); {rep.holdout_empty_marked} of {rep.holdout_empty} empty ones marked" if rep.n_holdout
             else "no masks held out")
     print(f"wrote {out}: trained on {rep.n_train} masks in {rep.seconds:.1f} s; {held}")
     return 0

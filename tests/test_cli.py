@@ -262,9 +262,10 @@ def test_segment_train_writes_a_model_and_reports_held_out_iou(segmenter_model):
     from autolabel.segment import MODEL_FORMAT, read_model_header
 
     model, proc = segmenter_model
-    m = re.search(r"trained on (\d+) masks in ([0-9.]+) s; held-out IoU ([0-9.]+) over (\d+) masks", proc.stdout)
+    m = re.search(r"trained on (\d+) masks in ([0-9.]+) s; held-out IoU ([0-9.]+) over (\d+) masks with a finger "
+                  r"\(.*\); (\d+) of (\d+) empty ones marked", proc.stdout)
     assert m and str(model) in proc.stdout, proc.stdout
-    assert int(m.group(1)) + int(m.group(4)) == 8
+    assert int(m.group(1)) + int(m.group(4)) + int(m.group(6)) == 8 and int(m.group(5)) <= int(m.group(6))
     header = read_model_header(model)
     assert header["format"] == MODEL_FORMAT and header["views"] == ["rear", "top"]
     assert header["training"]["n_masks"] == int(m.group(1)) and header["training"]["settings"]["steps"] == 2

@@ -307,6 +307,21 @@ def test_training_beats_trivial_predictors_on_held_out_frames(trained, samples):
     assert report.losses[-1] < 0.6 * report.losses[0]
 
 
+def test_holdout_iou_leaves_empty_masks_out_and_counts_them(samples):
+    # Empty the masks of two held-out frames: as a pair of empty masks their IoU would be 1.
+    _, hold = holdout_split(samples, TINY.holdout, TINY.holdout_run)
+    emptied = {samples[i].stem for i in hold[:1]} | {samples[i].stem for i in hold[-1:]}
+    data = [dataclasses.replace(s, mask=np.zeros_like(s.mask)) if s.stem in emptied else s for s in samples]
+    model, report = train_segmenter(data, TINY, seed=0)
+    empty = [i for i in hold if not data[i].mask.any()]
+    finger = [i for i in hold if data[i].mask.any()]
+    assert report.holdout_empty == len(empty) == 4 and len(finger) > 0
+    masks = {i: model(data[i].image[None], data[i].view)[0] for i in hold}
+    assert report.holdout_iou == pytest.approx(np.mean([mask_iou(masks[i], data[i].mask) for i in finger]))
+    assert report.holdout_empty_marked == sum(bool(masks[i].any()) for i in empty)
+    assert model.training["holdout_empty"] == 4
+
+
 def test_fine_tuning_starts_from_the_given_model(trained, samples, tmp_path):
     model, report = trained
     tune = dataclasses.replace(SMALL, steps=3, learning_rate=1e-3, warmup_steps=1)

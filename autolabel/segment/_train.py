@@ -174,9 +174,12 @@ class TrainReport:
     Attributes
     ----------
     n_train, n_holdout : masks trained on and held out.
-    holdout_iou : mean IoU of the trained segmenter's masks against the held-out masks
-        (a pair of empty masks counts 1); NaN without a hold-out.
+    holdout_iou : mean IoU of the trained segmenter's masks against the held-out masks that
+        hold a finger; NaN without one. Empty masks are counted apart: a pair of empty masks
+        would count 1 and hide how well the fingers are segmented.
     holdout_iou_by_view : the same per view.
+    holdout_empty : held-out masks without a finger (no-finger frames, a finger out of view).
+    holdout_empty_marked : how many of those the segmenter marked finger pixels in.
     losses : the training loss of every step.
     seconds : wall time of the training loop and the hold-out evaluation.
     """
@@ -185,6 +188,8 @@ class TrainReport:
     n_holdout: int
     holdout_iou: float
     holdout_iou_by_view: dict[str, float]
+    holdout_empty: int
+    holdout_empty_marked: int
     losses: tuple[float, ...]
     seconds: float
 
@@ -484,29 +489,31 @@ def train_segmenter(
             print(f"step {step + 1}/{settings.steps}  loss {float(loss):.4f}  {time.perf_counter() - t0:.0f} s",
                   file=sys.stderr, flush=True)
     model = NetworkSegmenter(net, settings.network, views)
-    ious = _holdout_ious(model, samples, hold)
-    by_view = {v: float(np.mean([x for i, x in ious.items() if samples[i].view == v]))
-               for v in views if any(samples[i].view == v for i in ious)}
-    n_hold = len(hold)
-    iou = float(np.mean(list(ious.values()))) if ious else float("nan")
+    predicted = _holdout_masks(model, samples, hold)
+    finger = {i: mask_iou(m, samples[i].mask) for i, m in predicted.items() if samples[i].mask.any()}
+    marked = sum(bool(m.any()) for i, m in predicted.items() if i not in finger)
+    by_view = {v: float(np.mean([x for i, x in finger.items() if samples[i].view == v]))
+               for v in views if any(samples[i].view == v for i in finger)}
+    n_hold, n_empty = len(hold), len(predicted) - len(finger)
+    iou = float(np.mean(list(finger.values()))) if finger else float("nan")
     seconds = time.perf_counter() - t0
     record = {
         "settings": to_dict(settings), "seed": int(seed), "n_masks": len(train), "n_holdout_masks": n_hold,
-        "sessions": sorted({s.session for s in samples}), "holdout_iou": iou if n_hold else None,
-        "holdout_iou_by_view": by_view, "seconds": round(seconds, 1),
-        "fine_tuned_from": None if start is None else dict(start.training),
+        "sessions": sorted({s.session for s in samples}), "holdout_iou": iou if finger else None,
+        "holdout_iou_by_view": by_view, "holdout_empty": n_empty, "holdout_empty_marked": marked,
+        "seconds": round(seconds, 1), "fine_tuned_from": None if start is None else dict(start.training),
     }
-    report = TrainReport(len(train), n_hold, iou, by_view, tuple(float(x) for x in losses), seconds)
+    report = TrainReport(len(train), n_hold, iou, by_view, n_empty, marked, tuple(float(x) for x in losses), seconds)
     return dataclasses.replace(model, training=record), report
 
 
-def _holdout_ious(model: NetworkSegmenter, samples: Sequence[Sample], hold: np.ndarray) -> dict[int, float]:
-    """``{sample index: IoU}`` of the model's masks, segmented in stacks of one view and size."""
+def _holdout_masks(model: NetworkSegmenter, samples: Sequence[Sample], hold: np.ndarray) -> dict[int, np.ndarray]:
+    """``{sample index: mask}`` of the model, segmented in stacks of one view and size."""
     groups: dict[tuple, list[int]] = {}
     for i in hold:
         groups.setdefault((samples[i].view, samples[i].image.shape), []).append(int(i))
-    ious = {}
+    out = {}
     for (view, _), idx in groups.items():
         masks = model(np.stack([samples[i].image for i in idx]), view)
-        ious.update({i: mask_iou(m, samples[i].mask) for i, m in zip(idx, masks, strict=True)})
-    return ious
+        out.update(zip(idx, masks, strict=True))
+    return out
