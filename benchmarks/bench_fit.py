@@ -33,6 +33,20 @@ weight map, matched target, runs of 16 frames):
   (:attr:`~autolabel.rasterizer.SilhouetteSettings.faces_per_tile`, default 40; 48 was the
   former default), a cheaper Jacobian with fewer as long as no unsaturated tile has more
   faces in reach;
+* ``mesh=200``, ``mesh=160``, ``mesh=160/faces=32``, ``mesh=120/faces=24``: a coarser
+  fitting mesh, the same analytic phalanx meshed with ~N faces (``target_faces`` of
+  :func:`~autolabel.meshes.builtin`, 260 by default; the sessions are still drawn from the
+  260-face one), with the default or fewer faces per tile. One run (2026-12-17, 30 frames, 4
+  combos; pooled clean / noisy): the fit 1.16 / 1.06× as fast with 200 faces, 1.19 / 1.12×
+  with 160, 1.33 / 1.38× with 160 and 32 a tile, 1.80 / 1.84× with 120 and 24 a tile; but
+  the clean tip median 0.306 mm became 0.455, 0.570, 0.570 and 0.668 mm and the rotation
+  median 3.99° became 6.1–11.0°: a coarser polygon is another shape, which the fit matches
+  with a shifted pose. Not taken. ``faces=32`` in the same run: 1.28 / 1.29× the fit rate,
+  every row's tip median within 0.003 mm of the base; but ``bench_rasterizer.py`` gave the
+  two-view Jacobian only 1.07–1.12× cheaper (6.72 → 6.29 ms with ``lax.map``, max |ΔA| to the
+  dense reference 2e-4 → 4e-3), and ``bench_label.py --baseline`` (``--short 64 --long 256
+  --repeat 2``) 17.89 → 18.32 frames/s end to end (1.02×, within its scatter), the fit stage
+  57 → 56.5 ms a frame. Not taken either;
 * ``tiles=all``: every tile of the window evaluated (``contour_tiles`` = all, as before
   contour culling; by default only the 160 tiles nearest the contour are). One run (30
   frames, 4 combos): every error and step count identical; the default fitted 1.51×
@@ -72,6 +86,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autolabel import fit, smooth, synth  # noqa: E402
 from autolabel.meshes import MeshArrays, builtin  # noqa: E402
+from autolabel.meshes._builtin import DEFAULT_FACES  # noqa: E402
 
 import _common as C  # noqa: E402
 
@@ -80,12 +95,17 @@ MAXED = [fit.RESULT_NAMES.index(n) for n in fit.USABLE_RESULTS if "max_steps" in
 COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "thumb"))
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "rescore=all", "one-stage", "w=tip", "binary", "no-care",
             "no-prior", "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
-            "faces=24", "tiles=all", "norm=rms", "tol=0.06", "steps=8", "truth-tips")
+            "faces=24", "mesh=200", "mesh=160", "mesh=160/faces=32", "mesh=120/faces=24", "tiles=all", "norm=rms",
+            "tol=0.06", "steps=8", "truth-tips")
 
 
-def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
-    """Return the settings of a variant and the source of its targets."""
+def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str, int]:
+    """Return the settings of a variant, the source of its targets and its fitting mesh's faces."""
     r = dataclasses.replace
+    if name.startswith("mesh="):  # "mesh=N" or "mesh=N/faces=K": the built-in shape meshed with ~N faces
+        faces, *rest = name.removeprefix("mesh=").split("/")
+        settings = variant(rest[0], base)[0] if rest else base
+        return settings, "detected", int(faces)
     table = {
         "base": (base, "detected"),
         "smoothed": (base, "detected"),
@@ -112,23 +132,23 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str]:
         "tol=0.06": (r(base, solver=r(base.solver, rtol=0.06, atol=0.06)), "detected"),
         "steps=8": (r(base, solver=r(base.solver, max_steps=8)), "detected"),
     }
-    return table[name]
+    return (*table[name], DEFAULT_FACES)
 
 
-def run_fit(mesh_arrays, cams, frames, settings, compiled: set):
+def run_fit(mesh_arrays, cams, frames, settings, compiled: set, faces: int):
     """Compile on one call's worth of frames (once per settings), then time the whole session.
 
     Every session has the same shapes (window, mesh size, chunk), so one compilation serves
     them all; ``compile_s`` is that first call (compilation plus one chunk), 0 afterwards.
     """
     compile_s = 0.0
-    if settings not in compiled:
+    if (settings, faces) not in compiled:
         k = min(int(frames.valid.shape[0]), settings.tracking.restart_every)
         head = jax.tree.map(lambda x: x[:k], frames)
         t0 = time.perf_counter()
         jax.block_until_ready(fit.fit_sequence(mesh_arrays, cams, head, settings).loss)
         compile_s = time.perf_counter() - t0
-        compiled.add(settings)
+        compiled.add((settings, faces))
     t0 = time.perf_counter()
     out = fit.fit_sequence(mesh_arrays, cams, frames, settings)
     jax.block_until_ready(out.loss)
@@ -181,12 +201,12 @@ def main(argv=None) -> int:
             )
             rig = C.load_session_rig(truth)
             cams = rig.stacked(C.VIEWS)
-            mesh = builtin(digit)
-            ma = MeshArrays.from_mesh(mesh)
             cache, fitted = {}, {}
             for name in variants:
-                settings, source = variant(name, base)
-                key = (settings.loss, settings.silhouette, source)
+                settings, source, faces = variant(name, base)
+                mesh = builtin(digit, target_faces=faces)  # the session is drawn from the default mesh
+                ma = MeshArrays.from_mesh(mesh)
+                key = (settings.loss, settings.silhouette, source, faces)
                 if key not in cache:
                     t0 = time.perf_counter()
                     frames, ok, tip_px_error = C.build_frames(truth, rig, mesh, ma, settings, source)
@@ -196,7 +216,7 @@ def main(argv=None) -> int:
                 if name == "smoothed" and key in fitted:
                     out, fit_s, compile_s = fitted[key]
                 else:
-                    out, fit_s, compile_s = run_fit(ma, cams, frames, settings, compiled)
+                    out, fit_s, compile_s = run_fit(ma, cams, frames, settings, compiled, faces)
                     fitted.setdefault(key, (out, fit_s, 0.0))
                 tip_e, rot_e = C.pose_errors(out.pose, truth, mesh)
                 steps = np.asarray(out.steps)

@@ -15,6 +15,7 @@ reference over a sub-batch, each both with ``jax.vmap`` over frames and with
 memory (where the backend reports it).
 
     python benchmarks/bench_rasterizer.py [--batch 64] [--window 64] [--faces-per-tile 40] [--contour-tiles 160]
+                                     [--mesh-faces 260]
 
 Runs unchanged on CPU and GPU (everything is jitted; timings use ``block_until_ready``).
 
@@ -40,6 +41,7 @@ import numpy as np
 
 from autolabel import synth
 from autolabel.meshes import builtin
+from autolabel.meshes._builtin import DEFAULT_FACES
 from autolabel.rasterizer import (
     Camera,
     Pose,
@@ -113,6 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tile", type=int, default=SilhouetteSettings.tile)
     ap.add_argument("--faces-per-tile", type=int, default=SilhouetteSettings.faces_per_tile)
     ap.add_argument("--contour-tiles", type=int, default=SilhouetteSettings.contour_tiles)
+    ap.add_argument("--mesh-faces", type=int, default=DEFAULT_FACES, help="faces of the built-in mesh (remeshed)")
     ap.add_argument("--sigma", type=float, default=SilhouetteSettings.sigma, help="px²")
     ap.add_argument("--focal", type=float, default=300.0, help="px (300 ≈ 2 px/mm at 150 mm)")
     ap.add_argument("--repeats", type=int, default=5)
@@ -123,7 +126,7 @@ def main(argv=None) -> int:
     settings = SilhouetteSettings(sigma=args.sigma, window=args.window, tile=args.tile,
                                   faces_per_tile=args.faces_per_tile, contour_tiles=args.contour_tiles)
     every_tile = dataclasses.replace(settings, contour_tiles=settings.tiles)
-    mesh = builtin("index")
+    mesh = builtin("index", target_faces=args.mesh_faces)
     verts = jnp.asarray(mesh.vertices, jnp.float32)
     faces = jnp.asarray(mesh.faces, jnp.int32)
     tip = verts[mesh.tip_index]

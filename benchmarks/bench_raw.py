@@ -7,7 +7,7 @@ finger leaving the view), ``desk`` (a wooden desk, the rest of the hand, a shado
 ``cluttered`` (changing app content, other fingers, unlisted no-finger frames in the middle,
 a long press, noise, JPEG, motion blur) and ``photoreal`` (the cluttered scene's events in
 24 frames, path traced by Mitsuba 3: shading, soft shadows, a glossy screen; needs the
-``photoreal`` extra, and ~15 s a frame on 2 cores at 16 samples per pixel); both
+``photoreal`` extra, and 1.7 s a frame on 2 cores at 16 samples per pixel); both
 hands, thumb and index. All sessions are labelled together with
 ``autolabel.label.label_sessions``, from their frames alone, once per segmenter:
 
@@ -21,7 +21,8 @@ hands, thumb and index. All sessions are labelled together with
   labelled again.
 
 Columns: the segmenter's mask IoU against the true full-finger masks (finger frames, both
-views), the share of finger frames accepted, the accepted labels' tip error (median, p95),
+views), the share of finger frames accepted, the same of the finger frames whose tip is in
+both views (the others are refused by design: a label needs both), the accepted labels' tip error (median, p95),
 accepted labels more than 5 mm off, no-finger frames accepted (both must be 0), and
 seconds per frame of the whole labelling (preprocessing and segmentation included).
 
@@ -77,6 +78,27 @@ pseudo-masks alone 6 labels > 5 mm (556 accepted); trained anew with the 50 mask
 (553); on the seed-11 sessions, fine-tuned from the same model with its masks, 9 → 5 (532 →
 541 accepted). Pseudo-masks with the rest of the finger left out of the loss (only the
 fitted phalanx and the background known) did no better: 8 (554) and 15 (563) on seed 11.
+Until 2026-12-17 the printed hold-out IoU counted a pair of empty masks as 1 (no-finger
+frames, a finger out of view), so the hold-out figures above run high; it is now over the
+masks with a finger.
+
+Photoreal (2026-12-17, ``--scenes photoreal --frames 24 --train-frames 24 --masks 100``; 4
+sessions of 24 frames, 18 with a finger, 15 of them with the tip in both views): the built-in
+segmenter is refused on every frame (the changing screen, as in the cluttered scene). Learned
+on 100 masks of the 4 training sessions (297 s; hold-out IoU 0.81 on the masks with a finger):
+mask IoU 0.66–0.83, 0–67 % accepted (0–80 % of the two-view frames), median 1.42–3.62 mm,
+**3 labels > 5 mm** (left thumb). There both views' masks stop 15–18 px short of the tip,
+which lies over dark keys and text, so the fit slides back along the finger the same way in
+both views, and every check passes. After one self-training round: IoU 0.78–0.85, 28–67 %,
+**5 > 5 mm** (right thumb, whose rear mask takes in the thumb's reflection in the glossy
+screen below the tip). 0 no-finger frames accepted. The network underfits these scenes: on
+the frames of its own training sessions its IoU is 0.80 / 0.79 (rear / top), on the test
+sessions 0.86 / 0.68. Trained 1,500 steps instead of 600 (11 min, outside the benchmark):
+0.85 / 0.83 on the training sessions and 0.87 / 0.79 on the test ones; labels 29 → 39 of 72
+accepted, median 1.94 → 1.25 mm, 3 → 1 > 5 mm. On the flat scenes 1,200 steps had let more
+wrong labels through (9 → 17), so the default stays at 600; the targets (≥ 90 % accepted,
+≤ 2 mm median, 0 wrong) are not met on photoreal sessions.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
@@ -173,8 +195,12 @@ def score(dataset: Path, truths: dict, segmenter, seconds: float) -> list[dict]:
         finger = ~truth.no_finger[idx]
         err = np.linalg.norm(d["tip"][mine] - truth.tip[idx], axis=1)
         good = acc & finger
+        # A label needs the tip in both views: a finger out of one view is refused by design.
+        size = np.array(truth.full_mask.shape[-1:-3:-1])
+        both = np.all((truth.tip_2d[idx] >= 0) & (truth.tip_2d[idx] < size), axis=(1, 2)) & finger
         rows.append(dict(
             session=name, iou=mask_iou(truth.path, truth, segmenter), accepted=good.sum() / max(finger.sum(), 1),
+            accepted_2v=(good & both).sum() / max(both.sum(), 1),
             med=np.median(err[good]) if good.any() else np.nan,
             p95=np.percentile(err[good], 95) if good.any() else np.nan,
             bad=int(np.sum(good & (err > BAD_MM))), empty=int(np.sum(acc & ~finger)), n_empty=int((~finger).sum()),
@@ -185,11 +211,11 @@ def score(dataset: Path, truths: dict, segmenter, seconds: float) -> list[dict]:
 
 def print_rows(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
-    print(f"{'session':28s} {'mask IoU':>8s} {'accepted':>9s} {'median':>7s} {'p95':>6s} {'>5 mm':>6s} "
-          f"{'empty acc.':>10s} {'s/frame':>8s}")
+    print(f"{'session':28s} {'mask IoU':>8s} {'accepted':>9s} {'of 2-view':>9s} {'median':>7s} {'p95':>6s} "
+          f"{'>5 mm':>6s} {'empty acc.':>10s} {'s/frame':>8s}")
     for r in rows:
-        print(f"{r['session']:28s} {r['iou']:8.3f} {r['accepted']:9.1%} {r['med']:7.2f} {r['p95']:6.2f} "
-              f"{r['bad']:6d} {r['empty']:>4d} of {r['n_empty']:<3d} {r['spf']:8.2f}")
+        print(f"{r['session']:28s} {r['iou']:8.3f} {r['accepted']:9.1%} {r['accepted_2v']:9.1%} {r['med']:7.2f} "
+              f"{r['p95']:6.2f} {r['bad']:6d} {r['empty']:>4d} of {r['n_empty']:<3d} {r['spf']:8.2f}")
     bad, empty = sum(r["bad"] for r in rows), sum(r["empty"] for r in rows)
     print(f"all sessions: {bad} labels > {BAD_MM} mm accepted, {empty} no-finger frames accepted (targets: 0, 0)",
           flush=True)
