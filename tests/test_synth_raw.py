@@ -300,3 +300,23 @@ def test_photoreal_views_show_skin_where_the_truth_mask_is(tmp_path):
     again = synth.make_raw_session(tmp_path / "again", "right", "index", "tap", 1, dataclasses.replace(CLEAN,
                                    leading_empty=0), seed=0, view_size=64, photoreal=settings)
     assert (again.path / "frames" / "000000.png").read_bytes() == (truth.path / "frames" / "000000.png").read_bytes()
+
+
+def test_vertex_normals_point_outward_and_default_to_the_plane_where_flattened():
+    import trimesh
+
+    from autolabel.synth._photoreal import vertex_normals
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    n = vertex_normals(v, f)
+    # A sphere's normal at a vertex is its direction from the centre.
+    assert np.all(np.sum(n * v / 5.0, axis=1) > 0.99)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    # Clipped flat onto z = 0 as the hand's parts are: the bottom cap's faces lose their area.
+    flat = np.column_stack([v[:, :2], np.maximum(v[:, 2], 0.0)])
+    flat[:, :2] *= np.where(v[:, 2:] < -4.0, 0.0, 1.0)  # the lowest vertices collapse to one point
+    n = vertex_normals(flat, f)
+    assert np.all(np.isfinite(n)) and np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    lonely = v[:, 2] < -4.9  # the pole: every face around it is now degenerate
+    assert lonely.any() and np.allclose(n[lonely], [0.0, 0.0, 1.0])

@@ -126,6 +126,23 @@ def mitsuba_sensor(camera: Camera, spp: int, seed: int = 0, settings: PhotorealS
     }
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Return unit normals ``(V, 3)``: the area-weighted sum of each vertex's face normals.
+
+    A vertex whose faces all have zero area (where a part is clipped flat onto ``z = 0``)
+    gets ``+z``, the plane's normal. Mitsuba's own ``recompute_vertex_normals`` warns on
+    every such vertex, hundreds of lines a session.
+    """
+    v = np.asarray(vertices, np.float64)
+    tri = v[np.asarray(faces)]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length: twice the area
+    normals = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], cross)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.where(length > 1e-12, normals / np.maximum(length, 1e-12), [0.0, 0.0, 1.0])
+
+
 def _mesh(mi, name: str, vertices: np.ndarray, faces: np.ndarray, bsdf: dict, emitter: dict | None = None):
     """Build a Mitsuba triangle mesh with smooth normals from phone-frame arrays."""
     props = mi.Properties()
@@ -136,8 +153,9 @@ def _mesh(mi, name: str, vertices: np.ndarray, faces: np.ndarray, bsdf: dict, em
     params = mi.traverse(mesh)
     params["vertex_positions"] = type(params["vertex_positions"])(np.asarray(vertices, np.float32).ravel())
     params["faces"] = type(params["faces"])(np.asarray(faces, np.uint32).ravel())
+    params["vertex_normals"] = type(params["vertex_normals"])(
+        vertex_normals(vertices, faces).astype(np.float32).ravel())
     params.update()
-    mesh.recompute_vertex_normals()
     return mesh
 
 
