@@ -133,12 +133,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     gets ``+z``, the plane's normal. Mitsuba's own ``recompute_vertex_normals`` warns on
     every such vertex, hundreds of lines a session.
     """
-    v = np.asarray(vertices, np.float64)
-    tri = v[np.asarray(faces)]
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces)
+    tri = v[f]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length: twice the area
     normals = np.zeros_like(v)
     for k in range(3):
-        np.add.at(normals, faces[:, k], cross)
+        np.add.at(normals, f[:, k], cross)
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return np.where(length > 1e-12, normals / np.maximum(length, 1e-12), [0.0, 0.0, 1.0])
 
