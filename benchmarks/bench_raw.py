@@ -95,9 +95,11 @@ screen below the tip). 0 no-finger frames accepted. The network underfits these 
 the frames of its own training sessions its IoU is 0.80 / 0.79 (rear / top), on the test
 sessions 0.86 / 0.68. Trained 1,500 steps instead of 600 (11 min, outside the benchmark):
 0.85 / 0.83 on the training sessions and 0.87 / 0.79 on the test ones; labels 29 → 39 of 72
-accepted, median 1.94 → 1.25 mm, 3 → 1 > 5 mm. On the flat scenes 1,200 steps had let more
-wrong labels through (9 → 17), so the default stays at 600; the targets (≥ 90 % accepted,
-≤ 2 mm median, 0 wrong) are not met on photoreal sessions.
+accepted, median 1.94 → 1.25 mm, 3 → 1 > 5 mm. But on the other scenes 1,500 steps overfit
+the 50 masks (671 s; hold-out IoU 0.915 against 0.91): all 16 sessions 2 → 17 labels > 5 mm
+(488 against 489 accepted), seed 11 9 → 11 (516 against 532). So the default stays at 600
+steps; the targets (≥ 90 % accepted, ≤ 2 mm median, 0 wrong) are not met on photoreal
+sessions.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
