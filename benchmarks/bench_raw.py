@@ -22,8 +22,8 @@ hands, thumb and index. All sessions are labelled together with
 
 Columns: the segmenter's mask IoU against the true full-finger masks (finger frames, both
 views), the share of finger frames accepted, the same of the finger frames whose tip is in
-both views (the others are refused by design: a label needs both), the accepted labels' tip error (median, p95),
-accepted labels more than 5 mm off, no-finger frames accepted (both must be 0), and
+both views (the others are refused by design: a label needs both), the accepted labels'
+tip error (median, p95), accepted labels more than 5 mm off, no-finger frames accepted (both must be 0), and
 seconds per frame of the whole labelling (preprocessing and segmentation included).
 
     python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
@@ -90,8 +90,8 @@ mask IoU 0.66–0.83, 0–67 % accepted (0–80 % of the two-view frames), media
 **3 labels > 5 mm** (left thumb). There both views' masks stop 15–18 px short of the tip,
 which lies over dark keys and text, so the fit slides back along the finger the same way in
 both views, and every check passes. After one self-training round: IoU 0.78–0.85, 28–67 %,
-**5 > 5 mm** (right thumb, whose rear mask takes in the thumb's reflection in the glossy
-screen below the tip). 0 no-finger frames accepted. The network underfits these scenes: on
+**5 > 5 mm** (right thumb, whose rear mask runs on past the tip onto a brick-coloured band
+of the screen's content; elsewhere masks run onto the wooden desk's edge behind the tip). 0 no-finger frames accepted. The network underfits these scenes: on
 the frames of its own training sessions its IoU is 0.80 / 0.79 (rear / top), on the test
 sessions 0.86 / 0.68. Trained 1,500 steps instead of 600 (11 min, outside the benchmark):
 0.85 / 0.83 on the training sessions and 0.87 / 0.79 on the test ones; labels 29 → 39 of 72
