@@ -91,8 +91,9 @@ mask IoU 0.66–0.83, 0–67 % accepted (0–80 % of the two-view frames), media
 which lies over dark keys and text, so the fit slides back along the finger the same way in
 both views, and every check passes. After one self-training round: IoU 0.78–0.85, 28–67 %,
 **5 > 5 mm** (right thumb, whose rear mask runs on past the tip onto a brick-coloured band
-of the screen's content; elsewhere masks run onto the wooden desk's edge behind the tip). 0 no-finger frames accepted. The network underfits these scenes: on
-the frames of its own training sessions its IoU is 0.80 / 0.79 (rear / top), on the test
+of the screen's content; elsewhere masks run onto the wooden desk's edge behind the tip). 0
+no-finger frames accepted. The network underfits these scenes: on the frames of its own
+training sessions its IoU is 0.80 / 0.79 (rear / top), on the test
 sessions 0.86 / 0.68. Trained 1,500 steps instead of 600 (11 min, outside the benchmark):
 0.85 / 0.83 on the training sessions and 0.87 / 0.79 on the test ones; labels 29 → 39 of 72
 accepted, median 1.94 → 1.25 mm, 3 → 1 > 5 mm. But on the other scenes 1,500 steps overfit
