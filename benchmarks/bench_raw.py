@@ -199,8 +199,8 @@ def score(dataset: Path, truths: dict, segmenter, seconds: float) -> list[dict]:
         err = np.linalg.norm(d["tip"][mine] - truth.tip[idx], axis=1)
         good = acc & finger
         # A label needs the tip in both views: a finger out of one view is refused by design.
-        size = np.array(truth.full_mask.shape[-1:-3:-1])
-        both = np.all((truth.tip_2d[idx] >= 0) & (truth.tip_2d[idx] < size), axis=(1, 2)) & finger
+        h, w = truth.full_mask.shape[-2:]
+        both = np.all((truth.tip_2d[idx] >= 0) & (truth.tip_2d[idx] < [w, h]), axis=(1, 2)) & finger
         rows.append(dict(
             session=name, iou=mask_iou(truth.path, truth, segmenter), accepted=good.sum() / max(finger.sum(), 1),
             accepted_2v=(good & both).sum() / max(both.sum(), 1),
