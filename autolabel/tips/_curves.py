@@ -120,23 +120,21 @@ def _chord_midpoints(mask: np.ndarray, tip_uv, axis_uv, s: np.ndarray, half_px: 
     the axis is outside the mask are skipped.
     """
     t, a = np.asarray(tip_uv, float), np.asarray(axis_uv, float)
+    s = np.asarray(s, float)
     n = np.array([-a[1], a[0]])
     q = np.arange(-half_px, half_px + step_px / 2, step_px)
     k0 = int(np.argmin(np.abs(q)))
-    mids, widths, kept = [], [], []
-    for si in s:
-        c = t - si * a
-        inside = _inside(mask, c + q[:, None] * n)
-        if not inside[k0]:
-            continue
-        out_lo = np.nonzero(~inside[:k0])[0]
-        out_hi = np.nonzero(~inside[k0:])[0]
-        lo = q[out_lo[-1] + 1] if len(out_lo) else q[0]
-        hi = q[k0 + out_hi[0] - 1] if len(out_hi) else q[-1]
-        mids.append(c + 0.5 * (lo + hi) * n)
-        widths.append(hi - lo)
-        kept.append(si)
-    return np.reshape(mids, (-1, 2)), np.asarray(widths), np.asarray(kept)
+    c = t - s[:, None] * a  # (k, 2) the chords' points on the axis
+    inside = _inside(mask, (c[:, None, :] + q[None, :, None] * n).reshape(-1, 2)).reshape(len(s), len(q))
+    keep = inside[:, k0]
+    # Each chord runs from the sample after the last outside one below k0 to the one before
+    # the first outside one from k0 on (the ends of the samples where there is none).
+    below = ~inside[:, k0 - 1::-1] if k0 > 0 else np.zeros((len(s), 0), bool)
+    lo = np.where(below.any(1), k0 - below.argmax(1), 0)
+    above = ~inside[:, k0:]
+    hi = np.where(above.any(1), k0 + above.argmax(1) - 1, len(q) - 1)
+    lo, hi = q[lo[keep]], q[hi[keep]]
+    return c[keep] + 0.5 * (lo + hi)[:, None] * n, hi - lo, s[keep]
 
 
 def chord_axis(
@@ -209,7 +207,10 @@ class Curve:
     def __call__(self, s) -> np.ndarray:
         """Curve points ``(n, 2)`` ``(u, v)`` at the free coordinates ``s`` ``(n,)``."""
         s = np.asarray(s, float)
-        f = np.polynomial.polynomial.polyval((s - self.offset) / self.scale, self.coef)
+        x = (s - self.offset) / self.scale
+        f = self.coef[-1] + 0.0 * x  # Horner, as numpy's polyval (without its per-call overhead)
+        for c in self.coef[-2::-1]:
+            f = c + f * x
         return self.origin + s[:, None] * self.axis + f[:, None] * self.normal
 
     @property
@@ -272,22 +273,25 @@ def fit_curve(mask: np.ndarray, degree: int = 2, along=None, origin=None) -> Cur
     return _fit_points(pts, degree, axis, np.array([-axis[1], axis[0]]), o)
 
 
+_PARTS = np.arange(17) / 16.0  # one narrowing step of _transitions
+
+
 def _inside(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Whether each point ``(n, 2)`` rounds to a set pixel (outside the image: False)."""
     h, w = mask.shape
-    iu, iv = np.round(pts[:, 0]).astype(np.int64), np.round(pts[:, 1]).astype(np.int64)
+    iu, iv = np.rint(pts).astype(np.int64).T
     valid = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-    out = np.zeros(len(pts), bool)
-    out[valid] = mask[iv[valid], iu[valid]]
-    return out
+    return mask[np.where(valid, iv, 0), np.where(valid, iu, 0)] & valid
 
 
 def _transitions(mask: np.ndarray, curve: Curve, s: np.ndarray, exits_only: bool = False) -> np.ndarray:
     """Where ``curve`` changes between inside and outside ``mask`` along the samples ``s`` ``(n,)``.
 
-    Each change between two samples is bisected (12 halvings) on the curve parameter, so a
-    crossing lands on the pixel edge to ``step / 4096``. ``exits_only`` keeps the changes
-    from inside to outside. Returns ``(k, 2)`` points in the order of ``s``.
+    Each change between two samples is narrowed down on the curve parameter to the first
+    change among 16 equal parts, three times over (all changes at once: 3 calls where
+    bisection takes 12), so a crossing lands on the pixel edge to ``step / 4096``.
+    ``exits_only`` keeps the changes from inside to outside. Returns ``(k, 2)`` points in the
+    order of ``s``.
     """
     inside = _inside(mask, curve(s))
     if exits_only:
@@ -296,13 +300,14 @@ def _transitions(mask: np.ndarray, curve: Curve, s: np.ndarray, exits_only: bool
         k = np.nonzero(inside[1:] != inside[:-1])[0]
     if len(k) == 0:
         return np.zeros((0, 2))
-    a, b = s[k].copy(), s[k + 1].copy()
+    a, b = s[k], s[k + 1]
     side_a = inside[k]
-    for _ in range(12):
-        mid = 0.5 * (a + b)
-        same = _inside(mask, curve(mid)) == side_a
-        a = np.where(same, mid, a)
-        b = np.where(same, b, mid)
+    rows = np.arange(len(k))
+    for _ in range(3):
+        grid = a[:, None] + (b - a)[:, None] * _PARTS  # (k, 17), both ends included
+        changed = _inside(mask, curve(grid[:, 1:-1].ravel())).reshape(len(k), -1) != side_a[:, None]
+        first = np.where(changed.any(1), changed.argmax(1), changed.shape[1])  # the part ending at the change
+        a, b = grid[rows, first], grid[rows, first + 1]
     return curve(0.5 * (a + b))
 
 

@@ -178,6 +178,17 @@ def _crossings(m: np.ndarray, settings: TipSettings, along=None) -> tuple[np.nda
     return curve_crossings(m, curve, settings.sample_step_px), curve.along
 
 
+def _contour_crossings(m: np.ndarray, settings: TipSettings) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Crossings ``(k, 2)`` of the curve with the contour (steps 2–3), and a warning where it took the other curve."""
+    cands, along = _crossings(m, settings)
+    if len(cands) < 2:
+        # The bounding box misleads on a blob; the other orientation is the paper's other curve.
+        cands2, _ = _crossings(m, settings, along="v" if along == "u" else "u")
+        if len(cands2) >= 2:
+            return cands2, ("the curve of the bounding box's orientation crossed the contour < 2 times",)
+    return cands, ()
+
+
 def _refit(
     m: np.ndarray, tip: np.ndarray, r: float, d: np.ndarray, settings: TipSettings,
 ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -250,15 +261,57 @@ def detect_tip(
     >>> np.round(r.tip_uv, 2).tolist(), r.reason, int(r.refined[:, 25:].sum())
     ([4.5, 19.5], '', 0)
     """
-    try:
-        arr = np.asarray(mask)
-        if arr.ndim == 3 and arr.shape[2] in (1, 3, 4):
-            arr = arr.any(axis=2)
-        if arr.ndim != 2 or arr.size == 0:
-            raise ValueError
-        arr = arr != 0
-    except (ValueError, TypeError):
-        return TipResult(None, np.zeros((0, 0), bool), reason=f"bad mask of shape {np.shape(mask)}")
+    return _detect(_MaskWork.of(mask, settings, hint_uv), view, hand, digit, settings, theta_px)
+
+
+@dataclass(eq=False)
+class _MaskWork:
+    """What :func:`detect_tip` finds on a mask before θ matters, kept for another pass with another θ.
+
+    ``arr`` is the mask as bool (None with ``reason`` for a bad one); on a mask with pixels,
+    ``window`` and ``offset`` are its bounding box with a margin and that box's origin, ``m``
+    the cleaned mask in the box, ``warnings`` what cleaning noted, ``hint`` the hint in box
+    coordinates; ``crossings`` caches the curve crossings on ``m``.
+    """
+
+    arr: np.ndarray | None
+    reason: str = ""
+    window: tuple[slice, slice] = (slice(0), slice(0))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    m: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    warnings: tuple[str, ...] = ()
+    hint: np.ndarray | None = None
+    crossings: tuple[np.ndarray, tuple[str, ...]] | None = None
+
+    @staticmethod
+    def of(mask, settings: TipSettings, hint_uv=None) -> _MaskWork:
+        try:
+            arr = np.asarray(mask)
+            if arr.ndim == 3 and arr.shape[2] in (1, 3, 4):
+                arr = arr.any(axis=2)
+            if arr.ndim != 2 or arr.size == 0:
+                raise ValueError
+            arr = arr != 0
+        except (ValueError, TypeError):
+            return _MaskWork(None, f"bad mask of shape {np.shape(mask)}")
+        if not arr.any():
+            return _MaskWork(arr)
+        # Work on the mask's bounding box with a margin of background: every step is local to the
+        # mask's pixels, so this changes nothing but the cost (a tenth of a 256² view's pixels).
+        window, offset = _crop_box(arr, _CROP_MARGIN_PX)
+        hint = None if hint_uv is None else np.asarray(hint_uv, float) - offset
+        m, warnings = clean_mask(arr[window], settings.max_hole_px, settings.warn_fraction, hint)
+        return _MaskWork(arr, "", window, offset, m, warnings, hint)
+
+
+def _detect(
+    work: _MaskWork, view: str, hand: str, digit: str, settings: TipSettings,
+    theta_px: float | Callable[[np.ndarray], float] | None,
+) -> TipResult:
+    """:func:`detect_tip` on a prepared mask."""
+    if work.arr is None:
+        return TipResult(None, np.zeros((0, 0), bool), reason=work.reason)
+    arr, window, offset, hint = work.arr, work.window, work.offset, work.hint
     empty = np.zeros(arr.shape, bool)
     direction = settings.direction(view, hand, digit)
     if direction is None:
@@ -266,17 +319,13 @@ def detect_tip(
     d = direction_vector(direction)
     if not arr.any():
         return TipResult(None, empty, reason="no finger")
-    # Work on the mask's bounding box with a margin of background: every step is local to the
-    # mask's pixels, so this changes nothing but the cost (a tenth of a 256² view's pixels).
-    window, offset = _crop_box(arr, _CROP_MARGIN_PX)
 
     def full(part: np.ndarray) -> np.ndarray:
         out = np.zeros(arr.shape, bool)
         out[window] = part
         return out
 
-    hint = None if hint_uv is None else np.asarray(hint_uv, float) - offset
-    m, warnings = clean_mask(arr[window], settings.max_hole_px, settings.warn_fraction, hint)
+    m, warnings = work.m, work.warnings
     area = int(m.sum())
     if area < settings.min_area_px:
         return TipResult(None, empty, reason=f"mask too small ({area} px < {settings.min_area_px})",
@@ -301,13 +350,13 @@ def detect_tip(
             if cut:
                 warnings += (f"cut away {cut} px of parts wider than a finger (a palm, a fist)",)
 
-    cands, along = _crossings(m, settings)
-    if len(cands) < 2:
-        # The bounding box misleads on a blob; the other orientation is the paper's other curve.
-        cands2, _ = _crossings(m, settings, along="v" if along == "u" else "u")
-        if len(cands2) >= 2:
-            cands = cands2
-            warnings += ("the curve of the bounding box's orientation crossed the contour < 2 times",)
+    if m is work.m and work.crossings is not None:  # nothing cut: as in the pass before
+        cands, noted = work.crossings
+    else:
+        cands, noted = _contour_crossings(m, settings)
+        if m is work.m:
+            work.crossings = cands, noted
+    warnings += noted
     if len(cands) < 2:
         return TipResult(None, empty, reason="tip not found", warnings=warnings, candidates=cands + offset,
                          mask=full(m))
@@ -382,8 +431,10 @@ def detect_tips(
         return triangulate([rig[v] for v in views], _stack_uv({v: r.tip_uv for v, r in results.items()}, views))
 
     hints = hints or {}
-    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=lambda uv, view=view: theta(view, uv),
-                            hint_uv=hints.get(view)) for view, m in masks.items()}
+    # Cleaning and the curve's crossings do not depend on θ: done once for both passes.
+    work = {view: _MaskWork.of(m, settings, hints.get(view)) for view, m in masks.items()}
+    out = {view: _detect(w, view, hand, digit, settings, lambda uv, view=view: theta(view, uv))
+           for view, w in work.items()}
     X, gap = triangulated(out)
     if X is None or not gap <= settings.max_ray_gap_mm:
         return out, None
@@ -394,8 +445,7 @@ def detect_tips(
             ratio = theta(view, tip_mm=X) / r.theta_px
             if not 1.0 / settings.max_theta_ratio <= ratio <= settings.max_theta_ratio:
                 return out, None
-    out = {view: detect_tip(m, view, hand, digit, settings, theta_px=theta(view, tip_mm=X), hint_uv=hints.get(view))
-           for view, m in masks.items()}
+    out = {view: _detect(w, view, hand, digit, settings, theta(view, tip_mm=X)) for view, w in work.items()}
     X2, gap = triangulated(out)
     if X2 is not None and gap <= settings.max_ray_gap_mm:
         X = X2
