@@ -514,3 +514,53 @@ def test_theta_factor_reaches_the_vertex_correction(sessions):
     assert corrected[1.1] >= N_FRAMES // 2, corrected
     assert corrected[1e3] == 0, corrected
     assert corrected[0.05] >= corrected[1.1], corrected
+
+
+def test_detect_tips_is_its_two_passes_of_detect_tip(sessions):
+    """``detect_tips`` (which cleans each mask once for both θ passes) equals ``detect_tip`` run twice.
+
+    The reference is the documented procedure built from the public functions: a first pass
+    with θ from one view, the tip triangulated, a second pass with θ from its depth. A disc
+    touching the finger in the top view, of radii from a finger's width to a palm's, is cut
+    away in both passes, in neither, or (θ differing between them) in the first only: a
+    second pass that reused the first's crossings on the uncut mask would then differ.
+    """
+    hand, digit = "left", "index"
+    path = sessions[hand, digit, True]["path"]
+    rig, length = load_rig(path / "rig.json"), builtin(digit).length_mm
+    settings = CONTOUR_ONLY
+    ref = np.asarray(rig.phone.screen_centre_mm, float) + (0.0, 0.0, tips.SCREEN_REF_Z_MM)
+
+    def theta(view, uv=None, tip_mm=None):
+        return tips.default_theta(rig[view], length, uv, tip_mm=tip_mm, reference_mm=ref,
+                                  factor=settings.theta_factor, fallback_px=settings.theta_fallback_px)
+
+    def was_cut(result):
+        return any("cut away" in w for w in result.warnings)
+
+    outcomes = set()
+    for finger in _read_masks(path, N_FRAMES)[::4]:
+        vs, us = np.nonzero(finger["top"])
+        centre = (int(us.mean()) + 40, int(vs.max()))  # beside the finger, toward the hand
+        for radius in [None, *range(30, 75, 4)]:
+            masks = dict(finger)
+            if radius is not None:
+                masks["top"] = cv2.circle(finger["top"].astype(np.uint8), centre, radius, 1, -1).astype(bool)
+            got, _ = tips.detect_tips(masks, rig, hand, digit, length, settings)
+            first = {v: tips.detect_tip(m, v, hand, digit, settings, theta_px=functools.partial(theta, v))
+                     for v, m in masks.items()}
+            X1, gap = geometry.triangulate([rig[v] for v in VIEWS], np.stack([first[v].tip_uv for v in VIEWS]))
+            if X1 is None or not gap <= settings.max_ray_gap_mm:
+                continue
+            want = {v: tips.detect_tip(m, v, hand, digit, settings, theta_px=theta(v, tip_mm=X1))
+                    for v, m in masks.items()}
+            ratios = [theta(v, tip_mm=X1) / first[v].theta_px for v in VIEWS]
+            if not all(1 / settings.max_theta_ratio <= q <= settings.max_theta_ratio for q in ratios):
+                want = first  # the triangulated point is not believed: no second pass
+            for v in VIEWS:
+                assert want[v].ok and got[v].ok
+                np.testing.assert_array_equal(got[v].tip_uv, want[v].tip_uv)
+                np.testing.assert_array_equal(got[v].refined, want[v].refined)
+                assert got[v].theta_px == want[v].theta_px and got[v].warnings == want[v].warnings
+            outcomes.add((was_cut(first["top"]), was_cut(want["top"])))
+    assert {(False, False), (True, True)} <= outcomes and outcomes - {(False, False), (True, True)}, outcomes
