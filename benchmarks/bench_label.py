@@ -43,6 +43,12 @@ that holds the mask, against f8ce058 (``--repeat 2``, defaults): 11.90 → 15.33
 (1.29×; rounds 11.72–12.09 and 14.84–15.83); in this process fit 57.5 ms a frame (65 %),
 tips 18.9, masks 4.4, measure 3.4, targets 2.8, write 1.3. Without a baseline
 (``--jobs default,1``): 15.38 frames/s with the defaults, 7.93 with ``--jobs 1``.
+On 2026-12-17 the same kind of machine ran about 3.4× slower (a pure-Python loop 2.9 s
+where it had taken well under 1 s): with the tips stage's cleaning and crossings done once
+for both θ passes, against a63314d (``--short 64 --long 256 --repeat 2``, defaults), 5.51 →
+5.28 frames/s (0.96×; rounds 5.39–5.64 and 4.81–5.76: no change shown end to end); in this
+process fit 170 ms a frame (65 %), tips 53 (77–80 before, the same day), masks 13,
+targets 11, measure 9, write 4.
 """
 
 from __future__ import annotations
