@@ -102,6 +102,17 @@ the 50 masks (671 s; hold-out IoU 0.915 against 0.91): all 16 sessions 2 → 17 
 steps; the targets (≥ 90 % accepted, ≤ 2 mm median, 0 wrong) are not met on photoreal
 sessions.
 
+The two labels > 5 mm of the learned model on all 16 sessions (2026-12-17, reproduced:
+cluttered right thumb, frames 19 and 21, 489 accepted) come from a top-view mask that runs
+past the tip as a flap over the screen's text lines: the top tip lands on the flap (8–10 px
+off), and the vertex correction moves the rear tip with it (10–11 px). Checks tried on
+these fits that did not separate them from the 457 accepted within 2 mm: the fitted
+silhouette's IoU with the refined mask over the tip cap's disc (0.83 and 0.86; good labels
+p5 0.88, p10 0.91), the network's uncertainty in a 12 px disc around the tip, the depth of
+the refined mask's deepest convexity defect over θ (top 0.99 and 1.16 against a good p99
+of 0.91, but rear good p99 1.44), and the mask's width near the tip over its width behind
+it (1.03, 1.04 against a good maximum of 1.04).
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
