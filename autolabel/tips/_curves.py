@@ -317,7 +317,7 @@ def curve_crossings(mask: np.ndarray, curve: Curve, step_px: float = 0.25) -> np
     The curve is sampled every ``step_px`` of its free coordinate, from one pixel before to
     one pixel after the fitted pixels' span, so both ends start outside. A point is inside
     when the pixel it rounds to is set (beyond the image: outside), so the contour is the
-    pixels' outer edges; each change between samples is bisected onto that edge.
+    pixels' outer edges; each change between samples is narrowed down onto that edge.
 
     Parameters
     ----------

@@ -119,7 +119,7 @@ class TipSettings:
     warn_fraction : other components of at least this fraction of the kept one's area are
         reported in ``TipResult.warnings``.
     sample_step_px : step along a curve's free coordinate when looking for its crossings
-        of the contour (each one found is then bisected onto the pixel edge).
+        of the contour (each one found is then narrowed down onto the pixel edge).
     local_refits : at most this many refits on the distal part (step 5); 0 is the paper's
         heuristic alone.
     border_px : candidates within this distance of the image border are passed over while
