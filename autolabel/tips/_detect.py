@@ -341,6 +341,7 @@ def _detect(
         except Exception as e:  # a caller's θ function must not take the frame down
             return f"theta function failed: {e!r}"
 
+    cut = 0
     if settings.max_width_factor is not None:
         # θ is the phalanx's image length with a margin; its DIP end's half width follows.
         r0 = radius(np.argwhere(m).mean(0)[::-1])
@@ -350,11 +351,11 @@ def _detect(
             if cut:
                 warnings += (f"cut away {cut} px of parts wider than a finger (a palm, a fist)",)
 
-    if m is work.m and work.crossings is not None:  # nothing cut: as in the pass before
+    if not cut and work.crossings is not None:  # the cleaned mask, as in the pass before
         cands, noted = work.crossings
     else:
         cands, noted = _contour_crossings(m, settings)
-        if m is work.m:
+        if not cut:
             work.crossings = cands, noted
     warnings += noted
     if len(cands) < 2:
