@@ -73,6 +73,19 @@ class QualitySettings:
         segmenter's ghost of a changed background or of screen content fits as well as a
         finger, but is not skin-coloured. On raw synthetic sessions real fingers scored
         0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
+    max_tip_not_skin : at most this fraction of each refined mask's pixels near the 2D tip
+        may look unlike skin (:attr:`autolabel.targets.FramePrep.tip_not_skin`); None: not
+        checked, as for masks the session brings (rough ones run past the tip).
+    max_tip_not_skin_segmented : the same where autolabel segmented the frames itself (see
+        :meth:`for_masks`). A network's mask that runs on past the finger's end over screen
+        content (text lines it takes for skin) takes the tip along, and the vertex
+        correction carries the other view's tip with it, so the two views agree on a wrong
+        point. On 16 raw synthetic sessions segmented by a network trained on 50 masks, the
+        two accepted labels more than 5 mm off had 0.47 and 0.32 of their top-view tip cap
+        unlike skin, the 457 within 2 mm at most 0.05 (p99), 0 in the rear view
+        (``benchmarks/bench_raw.py``). What it costs: a tip smeared by motion blur over the
+        screen (a fast tap) is unlike skin too, and so is a painted nail (set this to 1 for
+        such hands).
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
         most this far apart (RMS, mm); farther, the views found different things. Tips on
         the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
@@ -114,6 +127,8 @@ class QualitySettings:
     trend_half_window: int = 5
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
+    max_tip_not_skin: float | None = None
+    max_tip_not_skin_segmented: float = 0.2
     max_ray_gap_mm: float = 3.0
     max_ray_gap_mm_segmented: float = 2.0
     min_confirming: int = 3
@@ -124,8 +139,12 @@ class QualitySettings:
         """Return the thresholds for a session's masks: the ``…_segmented`` ones where autolabel made them."""
         if not segmented:
             return self
+        tip_not_skin = self.max_tip_not_skin_segmented
+        if self.max_tip_not_skin is not None:
+            tip_not_skin = min(self.max_tip_not_skin, tip_not_skin)
         return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented),
-                                   max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented))
+                                   max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented),
+                                   max_tip_not_skin=tip_not_skin)
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -192,7 +211,7 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
 
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
-    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan,
+    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan, tip_not_skin=(np.nan, np.nan),
 ) -> list[str]:
     """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
 
@@ -206,6 +225,7 @@ def quality_reasons(
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
     skin : per view, :attr:`autolabel.targets.FramePrep.skin` (NaN: not known, passes).
     ray_gap_mm : :attr:`autolabel.targets.FramePrep.ray_gap_mm` (NaN passes).
+    tip_not_skin : per view, :attr:`autolabel.targets.FramePrep.tip_not_skin` (NaN passes).
     """
     reasons = []
     if failure:
@@ -213,6 +233,11 @@ def quality_reasons(
     for v, value in zip(VIEWS, skin, strict=True):
         if value < q.min_skin:  # NaN passes
             reasons.append(f"not skin under the {v} mask ({value:.2f} < {q.min_skin})")
+    if q.max_tip_not_skin is not None:
+        for v, value in zip(VIEWS, tip_not_skin, strict=True):
+            if value > q.max_tip_not_skin:  # NaN passes
+                reasons.append(f"the {v} mask runs past the finger: {value:.2f} of its tip cap is not skin "
+                               f"(> {q.max_tip_not_skin})")
     if ray_gap_mm > q.max_ray_gap_mm:
         reasons.append(f"the views' tips do not meet (rays {ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
@@ -274,7 +299,7 @@ class TrackJudgement:
 def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
     quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
-    skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None,
+    skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None, tip_not_skin: np.ndarray | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -286,8 +311,8 @@ def judge_track(
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
     fps : the session's frame rate.
-    skin, ray_gap_mm : ``(N, V)`` and ``(N,)``, the front end's evidence
-        (:class:`~autolabel.targets.FramePrep`); None: not checked.
+    skin, ray_gap_mm, tip_not_skin : ``(N, V)``, ``(N,)`` and ``(N, V)``, the front end's
+        evidence (:class:`~autolabel.targets.FramePrep`); None: not checked.
 
     Returns
     -------
@@ -299,8 +324,9 @@ def judge_track(
     n = len(tips)
     skin = np.full((n, len(VIEWS)), np.nan) if skin is None else np.asarray(skin, float)
     gaps = np.full(n, np.nan) if ray_gap_mm is None else np.asarray(ray_gap_mm, float)
+    caps = np.full((n, len(VIEWS)), np.nan) if tip_not_skin is None else np.asarray(tip_not_skin, float)
     reasons = [
-        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i])
+        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i], caps[i])
         if fitted[i] else [] for i in range(n)
     ]
     use = fitted & np.array([not r for r in reasons], bool)

@@ -29,6 +29,13 @@ from .tips import TipSettings, detect_tips
 
 __all__ = ["FramePrep", "frame_targets", "prepare_frame"]
 
+#: The tip's cap for :attr:`FramePrep.tip_not_skin`: the refined pixels within this fraction
+#: of the cut radius θ of the 2D tip (a quarter of a phalanx's length: the fingertip's pad).
+TIP_CAP = 0.25
+#: A pixel whose skin likelihood (:func:`autolabel.segment.skin_likelihood`) is below this
+#: does not look like skin: 2.1 standard deviations off the skin cluster's chroma.
+NOT_SKIN = 0.1
+
 
 @dataclass
 class FramePrep:
@@ -48,6 +55,10 @@ class FramePrep:
     skin : ``(V,)`` mean skin likelihood (:func:`autolabel.segment.skin_likelihood`) of the
         view image under the refined mask: low where a "finger" is a segmentation ghost
         (changed background, screen content). NaN without view images.
+    tip_not_skin : ``(V,)`` the fraction of the refined mask's pixels near the 2D tip (within
+        :data:`TIP_CAP` · θ) that do not look like skin (:data:`NOT_SKIN`): high where the
+        mask runs on past the finger's end over something else, and the tip with it. NaN
+        without view images.
     ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
         found different things. NaN where not triangulated.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
@@ -64,6 +75,7 @@ class FramePrep:
     theta: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), 40.0))
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
     skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
+    tip_not_skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     ray_gap_mm: float = float("nan")
     touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
@@ -83,7 +95,7 @@ def prepare_frame(
     hand, digit : whose finger.
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
-    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin`.
+    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin` and ``.tip_not_skin``.
     hints : view → ``(2,)`` px where the finger was a frame before (its tip): the mask
         region nearest it is followed (:func:`autolabel.tips.detect_tips`).
     """
@@ -109,8 +121,13 @@ def prepare_frame(
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
         if images is not None and v in images and r.refined.any():
-            # Per pixel: the refined pixels alone, as one row of an image.
-            prep.skin[j] = float(skin_likelihood(np.ascontiguousarray(images[v][r.refined][None])).mean())
+            # Per pixel: the refined pixels alone, as one row of an image (row-major, as nonzero).
+            skin = skin_likelihood(np.ascontiguousarray(images[v][r.refined][None]))[0]
+            prep.skin[j] = float(skin.mean())
+            ys, xs = np.nonzero(r.refined)
+            cap = (xs - prep.tips[j, 0]) ** 2 + (ys - prep.tips[j, 1]) ** 2 <= (TIP_CAP * prep.theta[j]) ** 2
+            if cap.any():
+                prep.tip_not_skin[j] = float(np.mean(skin[cap] < NOT_SKIN))
     _, gap = triangulate([rig[v] for v in VIEWS], prep.tips)
     prep.ray_gap_mm = gap
     return prep

@@ -1,0 +1,70 @@
+"""The front end's evidence on one frame: what ``targets.prepare_frame`` measures in the view images.
+
+Ground truth: a flat raw synthetic session (noise and JPEG) drawn by ``autolabel.synth`` with
+its true finger masks, and a flap drawn past the top view's tip here, by hand: screen text
+(not skin) or the finger's own colour.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from autolabel import synth
+from autolabel.conventions import VIEWS
+from autolabel.io import read_rgb
+from autolabel.meshes import builtin
+from autolabel.quality import QualitySettings, quality_reasons
+from autolabel.session import open_session
+from autolabel.targets import prepare_frame
+
+
+@pytest.fixture(scope="module")
+def frame(tmp_path_factory):
+    truth = synth.make_raw_session(tmp_path_factory.mktemp("targets") / "s", "right", "index", "tap", 4,
+                                   synth.SCENES["flat"], seed=3, view_size=128)
+    session = open_session(truth.path)
+    assert truth.no_finger is not None and truth.full_mask is not None
+    i = int(np.flatnonzero(~truth.no_finger)[0])
+    stem = truth.stems[i]
+    images = {v: read_rgb(session.path / "views" / v / f"{stem}.png") for v in VIEWS}
+    masks = {v: truth.full_mask[i, j] for j, v in enumerate(VIEWS)}
+    return session.rig, stem, masks, images
+
+
+def _with_flap(masks, images, tip, axis, colour):
+    """The top mask and image with a disc of ``colour`` joined to the finger's end, beyond the tip."""
+    centre = tuple(int(round(x)) for x in tip + 5 * axis)
+    disc = np.zeros(masks["top"].shape, np.uint8)
+    cv2.circle(disc, centre, 5, 1, -1)
+    flap = disc.astype(bool) & ~masks["top"]
+    image = images["top"].copy()
+    image[flap] = colour
+    if tuple(colour) == (205, 205, 200):  # screen text: dark lines on light grey
+        image[flap & (np.arange(image.shape[0])[:, None] % 3 == 0)] = (40, 40, 40)
+    return {**masks, "top": masks["top"] | flap}, {**images, "top": image}
+
+
+def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
+    rig, stem, masks, images = frame
+    mesh = builtin("index")
+    good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
+    assert not good.reason and np.all(good.tip_not_skin <= 0.05), good.tip_not_skin
+    j = VIEWS.index("top")
+    skin_colour = np.median(images["top"][masks["top"]], axis=0).astype(np.uint8)
+    for colour, caught in (((205, 205, 200), True), (skin_colour, False)):
+        m, im = _with_flap(masks, images, good.tips[j], good.axes[j], colour)
+        bad = prepare_frame(stem, m, rig, "right", "index", mesh, images=im)
+        # The flap takes the top tip with it, whatever its colour; only its colour tells.
+        assert np.linalg.norm(bad.tips[j] - good.tips[j]) > 5
+        assert bad.tip_not_skin[1 - j] == good.tip_not_skin[1 - j]
+        assert (bad.tip_not_skin[j] > 0.5) == caught, (colour, bad.tip_not_skin)
+        fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
+        reasons = quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=True), skin=bad.skin,
+                                  ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin)
+        assert (reasons[:1] == [f"the top mask runs past the finger: {bad.tip_not_skin[j]:.2f} of its tip cap is "
+                                "not skin (> 0.2)"]) == caught, reasons
+        # Masks a session brings are not held to it: rough ones run past the tip.
+        assert quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=False), skin=bad.skin,
+                               ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin) == []
