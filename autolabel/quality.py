@@ -86,6 +86,18 @@ class QualitySettings:
         (``benchmarks/bench_raw.py``). What it costs: a tip smeared by motion blur over the
         screen (a fast tap) is unlike skin too, and so is a painted nail (set this to 1 for
         such hands).
+    min_tip_width : each refined mask's width a quarter of θ behind the 2D tip over the
+        finger's width further back (:attr:`autolabel.targets.FramePrep.tip_width`) must be
+        at least this; None: not checked, as for masks the session brings.
+    min_tip_width_segmented : the same where autolabel segmented the frames itself (see
+        :meth:`for_masks`). A network's mask that runs on past the finger over screen
+        content of the finger's own colour ends in a spur, which the tip follows. On 16 raw
+        synthetic sessions segmented by a network trained on 50 masks (``--seed 11``), 6 of
+        the 10 accepted labels more than 5 mm off (5.8–7.5 mm, cluttered indexes) ended in
+        spurs of 0.44–0.61 in the top view; the 418 within 2 mm had 0.80 and more there,
+        0.72 and more in the rear view. On the benchmark's own sessions (seed 0, not used
+        to choose it) the good labels had 0.76 (top) and 0.45 (rear) and more
+        (``benchmarks/bench_raw.py``).
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
         most this far apart (RMS, mm); farther, the views found different things. Tips on
         the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
@@ -129,6 +141,8 @@ class QualitySettings:
     min_skin: float = 0.25
     max_tip_not_skin: float | None = None
     max_tip_not_skin_segmented: float = 0.2
+    min_tip_width: float | None = None
+    min_tip_width_segmented: float = 0.65
     max_ray_gap_mm: float = 3.0
     max_ray_gap_mm_segmented: float = 2.0
     min_confirming: int = 3
@@ -139,12 +153,14 @@ class QualitySettings:
         """Return the thresholds for a session's masks: the ``…_segmented`` ones where autolabel made them."""
         if not segmented:
             return self
-        tip_not_skin = self.max_tip_not_skin_segmented
+        tip_not_skin, tip_width = self.max_tip_not_skin_segmented, self.min_tip_width_segmented
         if self.max_tip_not_skin is not None:
             tip_not_skin = min(self.max_tip_not_skin, tip_not_skin)
+        if self.min_tip_width is not None:
+            tip_width = max(self.min_tip_width, tip_width)
         return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented),
                                    max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented),
-                                   max_tip_not_skin=tip_not_skin)
+                                   max_tip_not_skin=tip_not_skin, min_tip_width=tip_width)
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -211,7 +227,7 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
 
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
-    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan, tip_not_skin=(np.nan, np.nan),
+    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan, tip_not_skin=(np.nan, np.nan), tip_width=(np.nan, np.nan),
 ) -> list[str]:
     """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
 
@@ -225,7 +241,8 @@ def quality_reasons(
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
     skin : per view, :attr:`autolabel.targets.FramePrep.skin` (NaN: not known, passes).
     ray_gap_mm : :attr:`autolabel.targets.FramePrep.ray_gap_mm` (NaN passes).
-    tip_not_skin : per view, :attr:`autolabel.targets.FramePrep.tip_not_skin` (NaN passes).
+    tip_not_skin, tip_width : per view, :attr:`autolabel.targets.FramePrep.tip_not_skin` and
+        ``.tip_width`` (NaN passes).
     """
     reasons = []
     if failure:
@@ -238,6 +255,11 @@ def quality_reasons(
             if value > q.max_tip_not_skin:  # NaN passes
                 reasons.append(f"the {v} mask runs past the finger: {value:.2f} of its tip cap is not skin "
                                f"(> {q.max_tip_not_skin})")
+    if q.min_tip_width is not None:
+        for v, value in zip(VIEWS, tip_width, strict=True):
+            if value < q.min_tip_width:  # NaN passes
+                reasons.append(f"the {v} mask ends in a spur: {value:.2f} of the finger's width behind its tip "
+                               f"(< {q.min_tip_width})")
     if ray_gap_mm > q.max_ray_gap_mm:
         reasons.append(f"the views' tips do not meet (rays {ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
@@ -300,6 +322,7 @@ def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
     quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
     skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None, tip_not_skin: np.ndarray | None = None,
+    tip_width: np.ndarray | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -311,8 +334,9 @@ def judge_track(
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
     fps : the session's frame rate.
-    skin, ray_gap_mm, tip_not_skin : ``(N, V)``, ``(N,)`` and ``(N, V)``, the front end's
-        evidence (:class:`~autolabel.targets.FramePrep`); None: not checked.
+    skin, ray_gap_mm, tip_not_skin, tip_width : ``(N, V)``, ``(N,)``, ``(N, V)`` and
+        ``(N, V)``, the front end's evidence (:class:`~autolabel.targets.FramePrep`); None:
+        not checked.
 
     Returns
     -------
@@ -325,8 +349,10 @@ def judge_track(
     skin = np.full((n, len(VIEWS)), np.nan) if skin is None else np.asarray(skin, float)
     gaps = np.full(n, np.nan) if ray_gap_mm is None else np.asarray(ray_gap_mm, float)
     caps = np.full((n, len(VIEWS)), np.nan) if tip_not_skin is None else np.asarray(tip_not_skin, float)
+    widths = np.full((n, len(VIEWS)), np.nan) if tip_width is None else np.asarray(tip_width, float)
     reasons = [
-        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i], caps[i])
+        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i], caps[i],
+                        widths[i])
         if fitted[i] else [] for i in range(n)
     ]
     use = fitted & np.array([not r for r in reasons], bool)

@@ -35,6 +35,30 @@ TIP_CAP = 0.25
 #: A pixel whose skin likelihood (:func:`autolabel.segment.skin_likelihood`) is below this
 #: does not look like skin: 2.1 standard deviations off the skin cluster's chroma.
 NOT_SKIN = 0.1
+#: Where :attr:`FramePrep.tip_width` measures the refined mask (fractions of θ behind the tip),
+#: and the stations whose median width is the finger's.
+TIP_WIDTH_AT = 0.25
+FINGER_WIDTH_AT = np.linspace(0.45, 0.8, 8)
+
+
+def _tip_width(refined: np.ndarray, tip_uv: np.ndarray, axis_uv: np.ndarray, theta_px: float) -> float:
+    """Return the mask's width :data:`TIP_WIDTH_AT` · θ behind the tip over the finger's width behind that.
+
+    Widths are taken across ``axis_uv`` (toward the tip), over the pixels of ``refined``
+    (``(H, W)`` bool) within 0.75 px of each station; the finger's is their median over
+    :data:`FINGER_WIDTH_AT`. NaN where the mask has no pixels there.
+    """
+    ys, xs = np.nonzero(refined)
+    d = np.stack([xs, ys], axis=1) - np.asarray(tip_uv, float)
+    along, across = d @ axis_uv, d @ np.array([-axis_uv[1], axis_uv[0]])
+
+    def width(station):
+        w = across[np.abs(along + station * theta_px) < 0.75]
+        return w.max() - w.min() + 1.0 if len(w) else np.nan
+
+    behind = np.array([width(q) for q in FINGER_WIDTH_AT])
+    finger = np.median(behind[np.isfinite(behind)]) if np.isfinite(behind).any() else np.nan
+    return float(width(TIP_WIDTH_AT) / finger) if finger > 0 else np.nan
 
 
 @dataclass
@@ -59,6 +83,10 @@ class FramePrep:
         :data:`TIP_CAP` · θ) that do not look like skin (:data:`NOT_SKIN`): high where the
         mask runs on past the finger's end over something else, and the tip with it. NaN
         without view images.
+    tip_width : ``(V,)`` the refined mask's width :data:`TIP_WIDTH_AT` · θ behind the 2D tip
+        over the finger's (its median over :data:`FINGER_WIDTH_AT`): a finger's rounded tip is nearly as wide a quarter
+        of θ behind its end as further back (0.76 and more on raw synthetic sessions); a
+        spur of the mask past the finger, over skin-coloured screen content, is narrower.
     ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
         found different things. NaN where not triangulated.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
@@ -76,6 +104,7 @@ class FramePrep:
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
     skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     tip_not_skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
+    tip_width: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     ray_gap_mm: float = float("nan")
     touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
@@ -120,6 +149,7 @@ def prepare_frame(
         prep.on_vertex[j] = r.on_vertex
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
+        prep.tip_width[j] = _tip_width(r.refined, prep.tips[j], prep.axes[j], prep.theta[j])
         if images is not None and v in images and r.refined.any():
             # Per pixel: the refined pixels alone, as one row of an image (row-major, as nonzero).
             skin = skin_likelihood(np.ascontiguousarray(images[v][r.refined][None]))[0]

@@ -17,7 +17,7 @@ from autolabel.io import read_rgb
 from autolabel.meshes import builtin
 from autolabel.quality import QualitySettings, quality_reasons
 from autolabel.session import open_session
-from autolabel.targets import prepare_frame
+from autolabel.targets import _tip_width, prepare_frame
 
 
 @pytest.fixture(scope="module")
@@ -68,3 +68,45 @@ def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
         # Masks a session brings are not held to it: rough ones run past the tip.
         assert quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=False), skin=bad.skin,
                                ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin) == []
+
+
+def test_tip_width_of_a_capsule_is_its_closed_form():
+    # A capsule of radius r along +x, tip at its right end: a quarter of θ behind the tip its
+    # width is the chord 2·sqrt(r² − (r − θ/4)²), further back 2r (both + 1 px of pixel extent).
+    r, theta = 10.0, 24.0
+    mask = np.zeros((64, 96), np.uint8)
+    cv2.line(mask, (20, 32), (70, 32), 1, thickness=int(2 * r + 1))
+    mask = mask.astype(bool)
+    tip = np.array([70.0 + r, 32.0])
+    got = _tip_width(mask, tip, np.array([1.0, 0.0]), theta)
+    d = theta / 4
+    want = (2 * np.sqrt(r * r - (r - d) ** 2) + 1) / (2 * r + 1)
+    assert abs(got - want) < 0.06, (got, want)
+    # A spur of 3 px beyond the same tip: the width there is the spur's.
+    cv2.line(mask.view(np.uint8), (80, 32), (88, 32), 1, thickness=3)
+    assert _tip_width(mask, tip + [8.0, 0.0], np.array([1.0, 0.0]), theta) < 0.3
+
+
+def test_a_mask_ending_in_a_spur_of_the_fingers_colour_is_caught(frame):
+    rig, stem, masks, images = frame
+    mesh = builtin("index")
+    good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
+    assert np.all(good.tip_width >= 0.8), good.tip_width
+    j = VIEWS.index("top")
+    start, end = (good.tips[j] - 2 * good.axes[j]), (good.tips[j] + 9 * good.axes[j])
+    spur = np.zeros(masks["top"].shape, np.uint8)
+    cv2.line(spur, tuple(int(round(x)) for x in start), tuple(int(round(x)) for x in end), 1, thickness=2)
+    spur = spur.astype(bool) & ~masks["top"]
+    image = images["top"].copy()
+    image[spur] = np.median(images["top"][masks["top"]], axis=0).astype(np.uint8)  # skin: not caught by colour
+    bad = prepare_frame(stem, {**masks, "top": masks["top"] | spur}, rig, "right", "index", mesh,
+                        images={**images, "top": image})
+    assert np.linalg.norm(bad.tips[j] - good.tips[j]) > 5
+    assert bad.tip_width[j] < 0.5 and bad.tip_width[1 - j] >= 0.8, bad.tip_width
+    assert bad.tip_not_skin[j] <= 0.2
+    fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
+    for segmented, want in ((True, [f"the top mask ends in a spur: {bad.tip_width[j]:.2f} of the finger's width "
+                                     "behind its tip (< 0.65)"]), (False, [])):
+        q = QualitySettings().for_masks(segmented=segmented)
+        assert quality_reasons("", *fit_ok, q, skin=bad.skin, ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin,
+                               tip_width=bad.tip_width) == want
