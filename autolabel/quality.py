@@ -83,7 +83,8 @@ class QualitySettings:
         point. On 16 raw synthetic sessions segmented by a network trained on 50 masks, the
         two accepted labels more than 5 mm off had 0.47 and 0.32 of their top-view tip cap
         unlike skin, the 457 within 2 mm at most 0.05 (p99), 0 in the rear view
-        (``benchmarks/bench_raw.py``). What it costs: a tip smeared by motion blur over the
+        (``benchmarks/bench_raw.py``); on 4 photoreal sessions a good label had 0.27 (0.2
+        rejected it). What it costs: a tip smeared by motion blur over the
         screen (a fast tap) is unlike skin too, and so is a painted nail (set this to 1 for
         such hands).
     min_tip_width : each refined mask's width a quarter of θ behind the 2D tip over the
@@ -140,7 +141,7 @@ class QualitySettings:
     max_label_sigma_mm: float = 3.5
     min_skin: float = 0.25
     max_tip_not_skin: float | None = None
-    max_tip_not_skin_segmented: float = 0.2
+    max_tip_not_skin_segmented: float = 0.3
     min_tip_width: float | None = None
     min_tip_width_segmented: float = 0.65
     max_ray_gap_mm: float = 3.0

@@ -113,6 +113,29 @@ the refined mask's deepest convexity defect over θ (top 0.99 and 1.16 against a
 of 0.91, but rear good p99 1.44), and the mask's width near the tip over its width behind
 it (1.03, 1.04 against a good maximum of 1.04).
 
+Two checks on the end of each segmented mask, taken since (2026-12-17; the kept sessions of
+the runs above labelled again with the same models, ``QualitySettings``
+``max_tip_not_skin_segmented`` 0.3 and ``min_tip_width_segmented`` 0.65): the share of the
+refined mask's pixels within a quarter of θ of the tip that do not look like skin (the flap
+over text: 0.32 and 0.47 in the top view, good labels p99 0.05), and the mask's width a
+quarter of θ behind the tip over the finger's (chosen on the seed-11 sessions, where 6 of
+the 10 labels > 5 mm, cluttered indexes near the session's end, had top-view masks ending in
+a spur over screen content of the finger's colour, 0.44–0.61, against 0.80 and more for the
+418 within 2 mm). Seed 0, learned: **2 → 0 labels > 5 mm**, 489 → 483 accepted (rejected: 4.1,
+5.2, 6.8 and 4.6 mm, and 1.9 and 2.0), median 0.66 → 0.65 mm, p95 2.19 → 2.02; seed 11:
+**10 → 2** (the desk right thumb's knuckles, above, remain), 460 → 448 accepted (the 8 labels
+> 5 mm, and 4 of 1.8–3.6 mm left unconfirmed beside them), median 0.80 → 0.78 mm, p95 2.73
+→ 2.18. On the true masks of those 32 sessions and of 4 photoreal ones (24 frames, a
+perfect segmenter), the width ratio is 0.75 or more on every frame; the skin share exceeds
+0.2 on 2 cluttered and 8 photoreal frames of 1,344, all but one where the finger moves
+20–75 mm a frame and motion blur smears its tip over the screen. On the 4 photoreal sessions
+of ``--scenes photoreal --frames 24 --train-frames 24 --masks 100`` (learned, run again):
+28 accepted, 6 labels > 5 mm, with or without the checks (with 0.2 instead of 0.3 for the
+skin share, 27: a label 1.1 mm off had 0.27). Those 6 (left thumb, 13.6–15.2 mm) are masks
+that stop short of the tip in both views, which neither check addresses; nor did the mask's
+width 0.1θ behind its tip (a blunt end: 0.96–1.12 in the rear view against good labels up to
+1.10).
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 

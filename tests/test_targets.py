@@ -64,7 +64,7 @@ def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
         reasons = quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=True), skin=bad.skin,
                                   ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin)
         assert (reasons[:1] == [f"the top mask runs past the finger: {bad.tip_not_skin[j]:.2f} of its tip cap is "
-                                "not skin (> 0.2)"]) == caught, reasons
+                                "not skin (> 0.3)"]) == caught, reasons
         # Masks a session brings are not held to it: rough ones run past the tip.
         assert quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=False), skin=bad.skin,
                                ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin) == []
@@ -103,7 +103,7 @@ def test_a_mask_ending_in_a_spur_of_the_fingers_colour_is_caught(frame):
                         images={**images, "top": image})
     assert np.linalg.norm(bad.tips[j] - good.tips[j]) > 5
     assert bad.tip_width[j] < 0.5 and bad.tip_width[1 - j] >= 0.8, bad.tip_width
-    assert bad.tip_not_skin[j] <= 0.2
+    assert bad.tip_not_skin[j] <= 0.3
     fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
     for segmented, want in ((True, [f"the top mask ends in a spur: {bad.tip_width[j]:.2f} of the finger's width "
                                      "behind its tip (< 0.65)"]), (False, [])):
