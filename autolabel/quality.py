@@ -84,9 +84,8 @@ class QualitySettings:
         two accepted labels more than 5 mm off had 0.47 and 0.32 of their top-view tip cap
         unlike skin, the 457 within 2 mm at most 0.05 (p99), 0 in the rear view
         (``benchmarks/bench_raw.py``); on 4 photoreal sessions a good label had 0.27 (0.2
-        rejected it). What it costs: a tip smeared by motion blur over the
-        screen (a fast tap) is unlike skin too, and so is a painted nail (set this to 1 for
-        such hands).
+        rejected it). What it costs: a tip smeared over the screen by motion blur (a fast
+        tap) is unlike skin too, and so is a painted nail (set this to 1 for such hands).
     min_tip_width : each refined mask's width a quarter of θ behind the 2D tip over the
         finger's width further back (:attr:`autolabel.targets.FramePrep.tip_width`) must be
         at least this; None: not checked, as for masks the session brings.

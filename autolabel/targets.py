@@ -84,9 +84,10 @@ class FramePrep:
         mask runs on past the finger's end over something else, and the tip with it. NaN
         without view images.
     tip_width : ``(V,)`` the refined mask's width :data:`TIP_WIDTH_AT` · θ behind the 2D tip
-        over the finger's (its median over :data:`FINGER_WIDTH_AT`): a finger's rounded tip is nearly as wide a quarter
-        of θ behind its end as further back (0.76 and more on raw synthetic sessions); a
-        spur of the mask past the finger, over skin-coloured screen content, is narrower.
+        over the finger's (its median over :data:`FINGER_WIDTH_AT`). A finger's rounded tip
+        is nearly as wide there as further back (0.75 and more on the true masks of raw
+        synthetic sessions); a spur of the mask past the finger, over screen content of
+        the finger's colour, is narrower. NaN where the mask has no pixels there.
     ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
         found different things. NaN where not triangulated.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
@@ -124,7 +125,8 @@ def prepare_frame(
     hand, digit : whose finger.
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
-    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin` and ``.tip_not_skin``.
+    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin` and
+        ``.tip_not_skin``.
     hints : view → ``(2,)`` px where the finger was a frame before (its tip): the mask
         region nearest it is followed (:func:`autolabel.tips.detect_tips`).
     """
