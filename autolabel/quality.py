@@ -98,6 +98,21 @@ class QualitySettings:
         0.72 and more in the rear view. On the benchmark's own sessions (seed 0, not used
         to choose it) the good labels had 0.76 (top) and 0.45 (rear) and more
         (``benchmarks/bench_raw.py``).
+    max_finger_past_tip : in at least one view, at most this fraction of what lies just past
+        the 2D tip may look like the finger (:attr:`autolabel.targets.FramePrep.finger_past_tip`);
+        None: not checked, as for masks the session brings.
+    max_finger_past_tip_segmented : the same where autolabel segmented the frames itself (see
+        :meth:`for_masks`). A network's masks that stop short of the finger's end in both
+        views (the end taken for something else) move both tips back along the finger, the
+        fit slides back with them, and the two views agree on the wrong point. Both views,
+        because past a right tip one view may see more of the hand (a thumb's rear view sees
+        the fingers it points at), seldom both. On 4 photoreal sessions segmented by a
+        network trained on 100 masks, the 6 accepted labels more than 5 mm off (a left thumb,
+        13.6–15.2 mm) had 0.43–0.93 in both views, the good ones 0.00; on 32 raw synthetic
+        sessions (two networks trained on 50 masks), the good labels had at most 0.13 and no
+        label changed (``benchmarks/bench_raw.py``). What it costs: on the true masks of those
+        36 sessions (a perfect segmenter), 4 frames of 1,344 have more than 0.35, all in
+        cluttered scenes whose screen or table has the finger's colour just past its tip.
     max_ray_gap_mm : the two views' 2D tips must be the same point: their rays may pass at
         most this far apart (RMS, mm); farther, the views found different things. Tips on
         the finger meet within 1.4 mm (p90) on raw synthetic sessions and 2 mm on noisy masks;
@@ -143,6 +158,8 @@ class QualitySettings:
     max_tip_not_skin_segmented: float = 0.3
     min_tip_width: float | None = None
     min_tip_width_segmented: float = 0.65
+    max_finger_past_tip: float | None = None
+    max_finger_past_tip_segmented: float = 0.35
     max_ray_gap_mm: float = 3.0
     max_ray_gap_mm_segmented: float = 2.0
     min_confirming: int = 3
@@ -153,14 +170,15 @@ class QualitySettings:
         """Return the thresholds for a session's masks: the ``…_segmented`` ones where autolabel made them."""
         if not segmented:
             return self
-        tip_not_skin, tip_width = self.max_tip_not_skin_segmented, self.min_tip_width_segmented
-        if self.max_tip_not_skin is not None:
-            tip_not_skin = min(self.max_tip_not_skin, tip_not_skin)
-        if self.min_tip_width is not None:
-            tip_width = max(self.min_tip_width, tip_width)
-        return dataclasses.replace(self, min_iou=max(self.min_iou, self.min_iou_segmented),
-                                   max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented),
-                                   max_tip_not_skin=tip_not_skin, min_tip_width=tip_width)
+        def stricter(pick, given, segmented):
+            return segmented if given is None else pick(given, segmented)
+
+        return dataclasses.replace(
+            self, min_iou=max(self.min_iou, self.min_iou_segmented),
+            max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented),
+            max_tip_not_skin=stricter(min, self.max_tip_not_skin, self.max_tip_not_skin_segmented),
+            min_tip_width=stricter(max, self.min_tip_width, self.min_tip_width_segmented),
+            max_finger_past_tip=stricter(min, self.max_finger_past_tip, self.max_finger_past_tip_segmented))
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -228,6 +246,7 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
     skin=(np.nan, np.nan), ray_gap_mm: float = np.nan, tip_not_skin=(np.nan, np.nan), tip_width=(np.nan, np.nan),
+    finger_past_tip=(np.nan, np.nan),
 ) -> list[str]:
     """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
 
@@ -241,8 +260,9 @@ def quality_reasons(
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
     skin : per view, :attr:`autolabel.targets.FramePrep.skin` (NaN: not known, passes).
     ray_gap_mm : :attr:`autolabel.targets.FramePrep.ray_gap_mm` (NaN passes).
-    tip_not_skin, tip_width : per view, :attr:`autolabel.targets.FramePrep.tip_not_skin` and
-        ``.tip_width`` (NaN passes).
+    tip_not_skin, tip_width, finger_past_tip : per view,
+        :attr:`autolabel.targets.FramePrep.tip_not_skin`, ``.tip_width`` and
+        ``.finger_past_tip`` (NaN passes).
     """
     reasons = []
     if failure:
@@ -260,6 +280,10 @@ def quality_reasons(
             if value < q.min_tip_width:  # NaN passes
                 reasons.append(f"the {v} mask ends in a spur: {value:.2f} of the finger's width behind its tip "
                                f"(< {q.min_tip_width})")
+    if q.max_finger_past_tip is not None and np.min(finger_past_tip) > q.max_finger_past_tip:  # NaN passes
+        reasons.append("both masks stop short of the finger's end: " + " and ".join(
+            f"{value:.2f} ({v})" for v, value in zip(VIEWS, finger_past_tip, strict=True))
+            + f" of what lies past their tips looks like the finger (> {q.max_finger_past_tip})")
     if ray_gap_mm > q.max_ray_gap_mm:
         reasons.append(f"the views' tips do not meet (rays {ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
@@ -322,7 +346,7 @@ def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
     quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
     skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None, tip_not_skin: np.ndarray | None = None,
-    tip_width: np.ndarray | None = None,
+    tip_width: np.ndarray | None = None, finger_past_tip: np.ndarray | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -334,8 +358,8 @@ def judge_track(
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
     fps : the session's frame rate.
-    skin, ray_gap_mm, tip_not_skin, tip_width : ``(N, V)``, ``(N,)``, ``(N, V)`` and
-        ``(N, V)``, the front end's evidence (:class:`~autolabel.targets.FramePrep`); None:
+    skin, ray_gap_mm, tip_not_skin, tip_width, finger_past_tip : ``(N, V)`` (``(N,)`` the
+        ray gaps), the front end's evidence (:class:`~autolabel.targets.FramePrep`); None:
         not checked.
 
     Returns
@@ -350,9 +374,10 @@ def judge_track(
     gaps = np.full(n, np.nan) if ray_gap_mm is None else np.asarray(ray_gap_mm, float)
     caps = np.full((n, len(VIEWS)), np.nan) if tip_not_skin is None else np.asarray(tip_not_skin, float)
     widths = np.full((n, len(VIEWS)), np.nan) if tip_width is None else np.asarray(tip_width, float)
+    past = np.full((n, len(VIEWS)), np.nan) if finger_past_tip is None else np.asarray(finger_past_tip, float)
     reasons = [
         quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i], caps[i],
-                        widths[i])
+                        widths[i], past[i])
         if fitted[i] else [] for i in range(n)
     ]
     use = fitted & np.array([not r for r in reasons], bool)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,6 +40,9 @@ NOT_SKIN = 0.1
 #: and the stations whose median width is the finger's.
 TIP_WIDTH_AT = 0.25
 FINGER_WIDTH_AT = np.linspace(0.45, 0.8, 8)
+#: A pixel looks like the finger when its chroma lies within this of the refined mask's median
+#: chroma (CIELAB a*, b* in OpenCV's 8-bit units; lightness left out, which shading changes).
+LIKE_FINGER = 8.0
 
 
 def _tip_width(refined: np.ndarray, tip_uv: np.ndarray, axis_uv: np.ndarray, theta_px: float) -> float:
@@ -59,6 +63,22 @@ def _tip_width(refined: np.ndarray, tip_uv: np.ndarray, axis_uv: np.ndarray, the
     behind = np.array([width(q) for q in FINGER_WIDTH_AT])
     finger = np.median(behind[np.isfinite(behind)]) if np.isfinite(behind).any() else np.nan
     return float(width(TIP_WIDTH_AT) / finger) if finger > 0 else np.nan
+
+
+def _past_tip(mask: np.ndarray, tip_uv: np.ndarray, axis_uv: np.ndarray, radius_px: float) -> np.ndarray:
+    """Return ``(K, 2)`` the pixels (row, column) just past the tip.
+
+    Those outside ``mask`` (``(H, W)`` bool), ahead of ``tip_uv`` along ``axis_uv`` and within
+    ``radius_px`` of it, clipped to the image.
+    """
+    h, w = mask.shape
+    r = int(np.ceil(radius_px))
+    x0, y0 = max(int(tip_uv[0]) - r, 0), max(int(tip_uv[1]) - r, 0)
+    x1, y1 = min(int(tip_uv[0]) + r + 2, w), min(int(tip_uv[1]) + r + 2, h)
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    dx, dy = xs - tip_uv[0], ys - tip_uv[1]
+    keep = (dx * axis_uv[0] + dy * axis_uv[1] > 0) & (dx * dx + dy * dy <= radius_px * radius_px) & ~mask[y0:y1, x0:x1]
+    return np.stack([ys[keep], xs[keep]], axis=1)
 
 
 @dataclass
@@ -88,6 +108,11 @@ class FramePrep:
         is nearly as wide there as further back (0.75 and more on the true masks of raw
         synthetic sessions); a spur of the mask past the finger, over screen content of
         the finger's colour, is narrower. NaN where the mask has no pixels there.
+    finger_past_tip : ``(V,)`` the fraction of the pixels just past the 2D tip (outside the
+        whole-finger mask, ahead of the tip along the axis, within :data:`TIP_CAP` · θ of it)
+        that look like the finger (its own chroma, :data:`LIKE_FINGER`): high where the mask
+        stops short of the finger's end and the finger goes on, low over what lies beyond a
+        finger. NaN without view images, or where nothing of the image lies past the tip.
     ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
         found different things. NaN where not triangulated.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
@@ -106,6 +131,7 @@ class FramePrep:
     skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     tip_not_skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     tip_width: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
+    finger_past_tip: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
     ray_gap_mm: float = float("nan")
     touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
@@ -125,8 +151,8 @@ def prepare_frame(
     hand, digit : whose finger.
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
-    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin` and
-        ``.tip_not_skin``.
+    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin`,
+        ``.tip_not_skin`` and ``.finger_past_tip``.
     hints : view → ``(2,)`` px where the finger was a frame before (its tip): the mask
         region nearest it is followed (:func:`autolabel.tips.detect_tips`).
     """
@@ -154,12 +180,20 @@ def prepare_frame(
         prep.tip_width[j] = _tip_width(r.refined, prep.tips[j], prep.axes[j], prep.theta[j])
         if images is not None and v in images and r.refined.any():
             # Per pixel: the refined pixels alone, as one row of an image (row-major, as nonzero).
-            skin = skin_likelihood(np.ascontiguousarray(images[v][r.refined][None]))[0]
+            finger = np.ascontiguousarray(images[v][r.refined][None])
+            skin = skin_likelihood(finger)[0]
             prep.skin[j] = float(skin.mean())
             ys, xs = np.nonzero(r.refined)
             cap = (xs - prep.tips[j, 0]) ** 2 + (ys - prep.tips[j, 1]) ** 2 <= (TIP_CAP * prep.theta[j]) ** 2
             if cap.any():
                 prep.tip_not_skin[j] = float(np.mean(skin[cap] < NOT_SKIN))
+            whole = r.refined if r.mask is None else r.mask
+            past = _past_tip(whole, prep.tips[j], prep.axes[j], TIP_CAP * prep.theta[j])
+            if len(past):
+                ahead = np.ascontiguousarray(images[v][past[:, 0], past[:, 1]][None])
+                chroma = [cv2.cvtColor(a, cv2.COLOR_RGB2LAB)[0, :, 1:].astype(np.float32) for a in (finger, ahead)]
+                off = np.linalg.norm(chroma[1] - np.median(chroma[0], axis=0), axis=1)
+                prep.finger_past_tip[j] = float(np.mean(off < LIKE_FINGER))
     _, gap = triangulate([rig[v] for v in VIEWS], prep.tips)
     prep.ray_gap_mm = gap
     return prep

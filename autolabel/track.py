@@ -153,7 +153,8 @@ def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJu
     quality = settings.quality.for_masks(segmented=not session.has_masks)
     verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, quality, settings.smooth,
                           session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]),
-                          np.stack([p.tip_not_skin for p in preps]), np.stack([p.tip_width for p in preps]))
+                          np.stack([p.tip_not_skin for p in preps]), np.stack([p.tip_width for p in preps]),
+                          np.stack([p.finger_past_tip for p in preps]))
     return verdict, fitted, tip_err
 
 

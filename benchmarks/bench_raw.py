@@ -136,6 +136,18 @@ that stop short of the tip in both views, which neither check addresses; nor did
 width 0.1θ behind its tip (a blunt end: 0.96–1.12 in the rear view against good labels up to
 1.10).
 
+A check on masks that stop short, taken since (2026-12-17, the same kept sessions and models
+labelled again; ``QualitySettings.max_finger_past_tip_segmented`` 0.35): the share of the
+pixels just past each 2D tip (outside the mask, ahead along the axis, within a quarter of θ)
+whose chroma lies within 8 (CIELAB a*, b*) of the refined mask's median, in both views.
+Photoreal, learned: **6 → 0 labels > 5 mm**, 28 → 22 accepted (the 6 bad ones, 0.43–0.93 in
+both views; good labels 0.00); seeds 0 and 11: no row changed (483 and 448 accepted, 0 and 2
+> 5 mm; good labels at most 0.13). True masks of the 36 sessions: 4 of 1,344 frames above
+0.35, all cluttered (the screen's brown panels or the wood table just past the tip). Tried
+first and not taken: the generic skin likelihood past the tip (37 of 248 cluttered true-mask
+frames above 0.3 in both views), and the full CIELAB distance to the tip cap's colour (the bad
+ones 0.20–0.37: lightness changes along a shaded finger).
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 

@@ -110,3 +110,33 @@ def test_a_mask_ending_in_a_spur_of_the_fingers_colour_is_caught(frame):
         q = QualitySettings().for_masks(segmented=segmented)
         assert quality_reasons("", *fit_ok, q, skin=bad.skin, ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin,
                                tip_width=bad.tip_width) == want
+
+
+def test_masks_stopping_short_of_the_fingers_end_in_both_views_are_caught(frame):
+    rig, stem, masks, images = frame
+    mesh = builtin("index")
+    good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
+    assert np.all(good.finger_past_tip <= 0.1), good.finger_past_tip
+    # Each view's mask cut straight across the finger a third of θ behind its tip; the image
+    # still shows the finger's end past the cut.
+    short = {}
+    for j, v in enumerate(VIEWS):
+        ys, xs = np.mgrid[:masks[v].shape[0], :masks[v].shape[1]]
+        along = (xs - good.tips[j, 0]) * good.axes[j, 0] + (ys - good.tips[j, 1]) * good.axes[j, 1]
+        short[v] = masks[v] & (along < -good.theta[j] / 3)
+    bad = prepare_frame(stem, short, rig, "right", "index", mesh, images=images)
+    assert not bad.reason and np.all(np.linalg.norm(bad.tips - good.tips, axis=1) > 5), bad.tips - good.tips
+    assert np.all(bad.finger_past_tip > 0.6), bad.finger_past_tip
+    fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
+    past = " and ".join(f"{x:.2f} ({v})" for v, x in zip(VIEWS, bad.finger_past_tip, strict=True))
+    want = (f"both masks stop short of the finger's end: {past} of what lies past their tips looks like the finger "
+            "(> 0.35)")
+    def reasons_with(q, past):
+        return quality_reasons("", *fit_ok, q, skin=bad.skin, ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin,
+                               tip_width=bad.tip_width, finger_past_tip=past)
+
+    for segmented, reasons in ((True, [want]), (False, [])):
+        q = QualitySettings().for_masks(segmented=segmented)
+        assert reasons_with(q, bad.finger_past_tip) == reasons
+        # In one view only, past a right tip, the rest of the hand may be seen: not enough.
+        assert reasons_with(q, np.array([bad.finger_past_tip[0], good.finger_past_tip[1]])) == []
