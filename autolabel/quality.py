@@ -51,7 +51,13 @@ class QualitySettings:
         a network segmenter; :class:`~autolabel.session.MaskSource`). Those masks follow the
         image's edges, so a fit that leaves this much of them uncovered has followed
         something else: on raw synthetic sessions, another finger's knuckles beside a thumb's
-        tip, or clutter (``benchmarks/bench_raw.py``; see :meth:`for_masks`).
+        tip, or clutter (``benchmarks/bench_raw.py``; see :meth:`for_masks`). 0.72 (0.65
+        before) rejected the last two accepted labels more than 5 mm off on 16 raw synthetic
+        sessions (a network trained on 50 masks, seed 11: a rear mask that takes in the curled
+        fingers' knuckles, IoU 0.68 and 0.71), for 8 others of 446 (6 within 2 mm); on the
+        benchmark's own 16 sessions it cost 6 of 483 (4 within 2 mm), on 4 photoreal sessions
+        5 of 22 (3 within 2 mm), whose network masks are poorer. Chosen on those two labels:
+        the margin is thin. 0.65 keeps more labels where a wrong one costs less.
     max_tip_error_px : distance between the projected 3D tip and the detected 2D tip.
     max_jump_mm : a fitted tip farther than this from its fitted neighbours on both sides
         (per frame at 30 fps, scaled by the session's fps) is an implausible jump; a spike,
@@ -146,7 +152,7 @@ class QualitySettings:
     """
 
     min_iou: float = 0.3
-    min_iou_segmented: float = 0.65
+    min_iou_segmented: float = 0.72
     max_tip_error_px: float = 12.0
     max_jump_mm: float = 30.0
     max_trend_ratio: float = 5.0
@@ -170,8 +176,8 @@ class QualitySettings:
         """Return the thresholds for a session's masks: the ``…_segmented`` ones where autolabel made them."""
         if not segmented:
             return self
-        def stricter(pick, given, segmented):
-            return segmented if given is None else pick(given, segmented)
+        def stricter(pick, given, ours):
+            return ours if given is None else pick(given, ours)
 
         return dataclasses.replace(
             self, min_iou=max(self.min_iou, self.min_iou_segmented),

@@ -148,6 +148,14 @@ first and not taken: the generic skin likelihood past the tip (37 of 248 clutter
 frames above 0.3 in both views), and the full CIELAB distance to the tip cap's colour (the bad
 ones 0.20–0.37: lightness changes along a shaded finger).
 
+``QualitySettings.min_iou_segmented`` raised from 0.65 to 0.72 after that (2026-12-17, the
+same sessions and models labelled again): seed 11, learned, **2 → 0 labels > 5 mm** (the desk
+right thumb's knuckles: rear IoU 0.68 and 0.71; the two were what chose the value), 448 → 438
+accepted (the others lost: 0.4–3.0 mm), median 0.78 → 0.77 mm; seed 0, learned, 483 → 477
+(1.1–4.4 mm lost), median 0.65 mm, p95 2.02 → 1.96; photoreal, learned, 22 → 17 (1.1–3.2 mm
+lost), median 2.04 → 2.14 mm; the built-in segmenter on seed 11 has 7 of its 415 accepted
+labels (0.3–1.2 mm) below 0.72 in a view. So every set above now has 0 labels > 5 mm.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
