@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -26,8 +26,73 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps", "neighbour_verdicts",
-           "quality_reasons", "touch_reasons"]
+__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps",
+           "neighbour_verdicts", "quality_reasons", "touch_reasons"]
+
+
+def _unknown_per_view() -> np.ndarray:
+    return np.full(len(VIEWS), np.nan)
+
+
+@dataclass(frozen=True)
+class FrontEvidence:
+    """What the front end saw of one frame, or of a track's ``N`` frames, for the checks of its masks and tips.
+
+    :func:`autolabel.targets.prepare_frame` measures it; :func:`quality_reasons` judges it.
+    The fields of one frame have shape ``(V,)`` (views in :data:`VIEWS` order) or ``()``; of a
+    track, ``(N, V)`` or ``(N,)`` (:meth:`stack`, :meth:`for_frames`). NaN: not known, which
+    passes its check.
+
+    Attributes
+    ----------
+    skin : ``(V,)`` mean skin likelihood (:func:`autolabel.segment.skin_likelihood`) of the
+        view image under the refined mask: low where a "finger" is a segmentation ghost
+        (changed background, screen content).
+    tip_not_skin : ``(V,)`` the fraction of the refined mask's pixels near the 2D tip (within
+        :data:`autolabel.targets.TIP_CAP` · θ) that do not look like skin
+        (:data:`autolabel.targets.NOT_SKIN`): high where the mask runs on past the finger's
+        end over something else, and the tip with it.
+    tip_width : ``(V,)`` the refined mask's width :data:`autolabel.targets.TIP_WIDTH_AT` · θ
+        behind the 2D tip over the finger's (its median over
+        :data:`autolabel.targets.FINGER_WIDTH_AT`). A finger's rounded tip is nearly as wide
+        there as further back (0.75 and more on the true masks of raw synthetic sessions); a
+        spur of the mask past the finger, over screen content of the finger's colour, is
+        narrower. NaN where the mask has no pixels there.
+    finger_past_tip : ``(V,)`` the fraction of the pixels just past the 2D tip (outside the
+        whole-finger mask, ahead of the tip along the axis, within
+        :data:`autolabel.targets.TIP_CAP` · θ of it) that look like the finger (its own chroma,
+        :data:`autolabel.targets.LIKE_FINGER`): high where the mask stops short of the
+        finger's end and the finger goes on, low over what lies beyond a finger. NaN where
+        nothing of the image lies past the tip.
+    ray_gap_mm : ``()`` how far apart the two views' tip rays pass (RMS, mm): large where the
+        views found different things. NaN where not triangulated.
+    """
+
+    skin: np.ndarray = field(default_factory=_unknown_per_view)
+    tip_not_skin: np.ndarray = field(default_factory=_unknown_per_view)
+    tip_width: np.ndarray = field(default_factory=_unknown_per_view)
+    finger_past_tip: np.ndarray = field(default_factory=_unknown_per_view)
+    ray_gap_mm: np.ndarray = field(default_factory=lambda: np.array(np.nan))
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, np.asarray(getattr(self, f.name), np.float64))
+
+    @classmethod
+    def for_frames(cls, n: int, **known) -> FrontEvidence:
+        """Evidence of ``n`` frames: the fields given in ``known`` (``(N, V)``, ray gaps ``(N,)``), NaN the others."""
+        unknown = {f.name: np.full((n, *np.shape(f.default_factory())), np.nan)  # type: ignore[misc]
+                   for f in dataclasses.fields(cls) if f.name not in known}
+        return cls(**unknown, **known)
+
+    @classmethod
+    def stack(cls, frames: Sequence[FrontEvidence]) -> FrontEvidence:
+        """One track's evidence from its frames' (a leading axis ``N`` on every field)."""
+        return cls(**{f.name: np.stack([getattr(e, f.name) for e in frames]) for f in dataclasses.fields(cls)})
+
+    def __getitem__(self, index) -> FrontEvidence:
+        """Return the evidence of one frame (or of a slice of frames) of a track."""
+        return FrontEvidence(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
 
 
 @dataclass(frozen=True)
@@ -80,7 +145,7 @@ class QualitySettings:
         finger, but is not skin-coloured. On raw synthetic sessions real fingers scored
         0.4–0.9 (darker in the top view), ghosts 0.05–0.17 (``benchmarks/bench_raw.py``).
     max_tip_not_skin : at most this fraction of each refined mask's pixels near the 2D tip
-        may look unlike skin (:attr:`autolabel.targets.FramePrep.tip_not_skin`); None: not
+        may look unlike skin (:attr:`FrontEvidence.tip_not_skin`); None: not
         checked, as for masks the session brings (rough ones run past the tip).
     max_tip_not_skin_segmented : the same where autolabel segmented the frames itself (see
         :meth:`for_masks`). A network's mask that runs on past the finger's end over screen
@@ -93,7 +158,7 @@ class QualitySettings:
         rejected it). What it costs: a tip smeared over the screen by motion blur (a fast
         tap) is unlike skin too, and so is a painted nail (set this to 1 for such hands).
     min_tip_width : each refined mask's width a quarter of θ behind the 2D tip over the
-        finger's width further back (:attr:`autolabel.targets.FramePrep.tip_width`) must be
+        finger's width further back (:attr:`FrontEvidence.tip_width`) must be
         at least this; None: not checked, as for masks the session brings.
     min_tip_width_segmented : the same where autolabel segmented the frames itself (see
         :meth:`for_masks`). A network's mask that runs on past the finger over screen
@@ -105,7 +170,7 @@ class QualitySettings:
         to choose it) the good labels had 0.76 (top) and 0.45 (rear) and more
         (``benchmarks/bench_raw.py``).
     max_finger_past_tip : in at least one view, at most this fraction of what lies just past
-        the 2D tip may look like the finger (:attr:`autolabel.targets.FramePrep.finger_past_tip`);
+        the 2D tip may look like the finger (:attr:`FrontEvidence.finger_past_tip`);
         None: not checked, as for masks the session brings.
     max_finger_past_tip_segmented : the same where autolabel segmented the frames itself (see
         :meth:`for_masks`). A network's masks that stop short of the finger's end in both
@@ -250,9 +315,8 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
 
 
 def quality_reasons(
-    failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0,
-    skin=(np.nan, np.nan), ray_gap_mm: float = np.nan, tip_not_skin=(np.nan, np.nan), tip_width=(np.nan, np.nan),
-    finger_past_tip=(np.nan, np.nan),
+    failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0, *,
+    evidence: FrontEvidence | None = None,
 ) -> list[str]:
     """Why one frame's fit should not be used (empty: it passes), view order as :data:`VIEWS`.
 
@@ -264,34 +328,31 @@ def quality_reasons(
     jump_mm : :func:`neighbour_jumps`' figure.
     q : the thresholds.
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
-    skin : per view, :attr:`autolabel.targets.FramePrep.skin` (NaN: not known, passes).
-    ray_gap_mm : :attr:`autolabel.targets.FramePrep.ray_gap_mm` (NaN passes).
-    tip_not_skin, tip_width, finger_past_tip : per view,
-        :attr:`autolabel.targets.FramePrep.tip_not_skin`, ``.tip_width`` and
-        ``.finger_past_tip`` (NaN passes).
+    evidence : the front end's, of this frame (:class:`FrontEvidence`); None: not known, passes.
     """
+    e = FrontEvidence() if evidence is None else evidence
     reasons = []
     if failure:
         reasons.append(f"solver: {failure}")
-    for v, value in zip(VIEWS, skin, strict=True):
+    for v, value in zip(VIEWS, e.skin, strict=True):
         if value < q.min_skin:  # NaN passes
             reasons.append(f"not skin under the {v} mask ({value:.2f} < {q.min_skin})")
     if q.max_tip_not_skin is not None:
-        for v, value in zip(VIEWS, tip_not_skin, strict=True):
+        for v, value in zip(VIEWS, e.tip_not_skin, strict=True):
             if value > q.max_tip_not_skin:  # NaN passes
                 reasons.append(f"the {v} mask runs past the finger: {value:.2f} of its tip cap is not skin "
                                f"(> {q.max_tip_not_skin})")
     if q.min_tip_width is not None:
-        for v, value in zip(VIEWS, tip_width, strict=True):
+        for v, value in zip(VIEWS, e.tip_width, strict=True):
             if value < q.min_tip_width:  # NaN passes
                 reasons.append(f"the {v} mask ends in a spur: {value:.2f} of the finger's width behind its tip "
                                f"(< {q.min_tip_width})")
-    if q.max_finger_past_tip is not None and np.min(finger_past_tip) > q.max_finger_past_tip:  # NaN passes
+    if q.max_finger_past_tip is not None and np.min(e.finger_past_tip) > q.max_finger_past_tip:  # NaN passes
         reasons.append("both masks stop short of the finger's end: " + " and ".join(
-            f"{value:.2f} ({v})" for v, value in zip(VIEWS, finger_past_tip, strict=True))
+            f"{value:.2f} ({v})" for v, value in zip(VIEWS, e.finger_past_tip, strict=True))
             + f" of what lies past their tips looks like the finger (> {q.max_finger_past_tip})")
-    if ray_gap_mm > q.max_ray_gap_mm:
-        reasons.append(f"the views' tips do not meet (rays {ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
+    if e.ray_gap_mm > q.max_ray_gap_mm:
+        reasons.append(f"the views' tips do not meet (rays {e.ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
         if not value >= q.min_iou:
             reasons.append(f"IoU {v} {value:.2f} < {q.min_iou}")
@@ -350,9 +411,8 @@ class TrackJudgement:
 
 def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
-    quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0,
-    skin: np.ndarray | None = None, ray_gap_mm: np.ndarray | None = None, tip_not_skin: np.ndarray | None = None,
-    tip_width: np.ndarray | None = None, finger_past_tip: np.ndarray | None = None,
+    quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0, *,
+    evidence: FrontEvidence | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -364,8 +424,7 @@ def judge_track(
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
     fps : the session's frame rate.
-    skin, ray_gap_mm, tip_not_skin, tip_width, finger_past_tip : ``(N, V)`` (``(N,)`` the
-        ray gaps), the front end's evidence (:class:`~autolabel.targets.FramePrep`); None:
+    evidence : the front end's, of the ``N`` frames (:class:`FrontEvidence`); None: not known,
         not checked.
 
     Returns
@@ -376,16 +435,9 @@ def judge_track(
     fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)
     jumps = neighbour_jumps(tips, fitted)
     n = len(tips)
-    skin = np.full((n, len(VIEWS)), np.nan) if skin is None else np.asarray(skin, float)
-    gaps = np.full(n, np.nan) if ray_gap_mm is None else np.asarray(ray_gap_mm, float)
-    caps = np.full((n, len(VIEWS)), np.nan) if tip_not_skin is None else np.asarray(tip_not_skin, float)
-    widths = np.full((n, len(VIEWS)), np.nan) if tip_width is None else np.asarray(tip_width, float)
-    past = np.full((n, len(VIEWS)), np.nan) if finger_past_tip is None else np.asarray(finger_past_tip, float)
-    reasons = [
-        quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, skin[i], gaps[i], caps[i],
-                        widths[i], past[i])
-        if fitted[i] else [] for i in range(n)
-    ]
+    evidence = FrontEvidence.for_frames(n) if evidence is None else evidence
+    reasons = [quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, evidence=evidence[i])
+               if fitted[i] else [] for i in range(n)]
     use = fitted & np.array([not r for r in reasons], bool)
     # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.
     for _ in range(len(tips)):

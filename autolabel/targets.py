@@ -24,19 +24,20 @@ from .geometry import triangulate
 from .init import InitSettings, best_starts, default_axis, start_hypotheses
 from .losses import TouchTarget, ViewTargets, touch_target, view_target_arrays
 from .meshes import Mesh, MeshArrays
+from .quality import FrontEvidence
 from .rig import Rig
 from .segment import is_no_finger, skin_likelihood
 from .tips import TipSettings, detect_tips
 
 __all__ = ["FramePrep", "frame_targets", "prepare_frame"]
 
-#: The tip's cap for :attr:`FramePrep.tip_not_skin`: the refined pixels within this fraction
+#: The tip's cap for :attr:`~autolabel.quality.FrontEvidence.tip_not_skin`: the refined pixels within this fraction
 #: of the cut radius θ of the 2D tip (a quarter of a phalanx's length: the fingertip's pad).
 TIP_CAP = 0.25
 #: A pixel whose skin likelihood (:func:`autolabel.segment.skin_likelihood`) is below this
 #: does not look like skin: 2.1 standard deviations off the skin cluster's chroma.
 NOT_SKIN = 0.1
-#: Where :attr:`FramePrep.tip_width` measures the refined mask (fractions of θ behind the tip),
+#: Where :attr:`~autolabel.quality.FrontEvidence.tip_width` measures the refined mask (fractions of θ behind the tip),
 #: and the stations whose median width is the finger's.
 TIP_WIDTH_AT = 0.25
 FINGER_WIDTH_AT = np.linspace(0.45, 0.8, 8)
@@ -96,25 +97,9 @@ class FramePrep:
     full : per view, the cleaned whole-finger mask the tip was found on.
     theta : ``(V,)`` the cut radii θ (px).
     on_vertex : ``(V,)`` views whose tip is the projected tip vertex.
-    skin : ``(V,)`` mean skin likelihood (:func:`autolabel.segment.skin_likelihood`) of the
-        view image under the refined mask: low where a "finger" is a segmentation ghost
-        (changed background, screen content). NaN without view images.
-    tip_not_skin : ``(V,)`` the fraction of the refined mask's pixels near the 2D tip (within
-        :data:`TIP_CAP` · θ) that do not look like skin (:data:`NOT_SKIN`): high where the
-        mask runs on past the finger's end over something else, and the tip with it. NaN
-        without view images.
-    tip_width : ``(V,)`` the refined mask's width :data:`TIP_WIDTH_AT` · θ behind the 2D tip
-        over the finger's (its median over :data:`FINGER_WIDTH_AT`). A finger's rounded tip
-        is nearly as wide there as further back (0.75 and more on the true masks of raw
-        synthetic sessions); a spur of the mask past the finger, over screen content of
-        the finger's colour, is narrower. NaN where the mask has no pixels there.
-    finger_past_tip : ``(V,)`` the fraction of the pixels just past the 2D tip (outside the
-        whole-finger mask, ahead of the tip along the axis, within :data:`TIP_CAP` · θ of it)
-        that look like the finger (its own chroma, :data:`LIKE_FINGER`): high where the mask
-        stops short of the finger's end and the finger goes on, low over what lies beyond a
-        finger. NaN without view images, or where nothing of the image lies past the tip.
-    ray_gap_mm : how far apart the two views' tip rays pass (RMS, mm): large where the views
-        found different things. NaN where not triangulated.
+    evidence : what the checks of the masks and tips judge
+        (:class:`~autolabel.quality.FrontEvidence`); its image figures are NaN without view
+        images, all of it NaN where the frame cannot be fitted.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
         none (:class:`autolabel.touches.FrameTouches`).
     """
@@ -128,11 +113,7 @@ class FramePrep:
     full: list = field(default_factory=list)
     theta: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), 40.0))
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
-    skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
-    tip_not_skin: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
-    tip_width: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
-    finger_past_tip: np.ndarray = field(default_factory=lambda: np.full(len(VIEWS), np.nan))
-    ray_gap_mm: float = float("nan")
+    evidence: FrontEvidence = field(default_factory=FrontEvidence)
     touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
@@ -151,8 +132,8 @@ def prepare_frame(
     hand, digit : whose finger.
     mesh : the phalanx (its length sets the cut radius).
     settings : tip detection; ``settings.min_area_px`` is also the "no finger" test.
-    images : view → ``(H, W, 3)`` RGB view image, for :attr:`FramePrep.skin`,
-        ``.tip_not_skin`` and ``.finger_past_tip``.
+    images : view → ``(H, W, 3)`` RGB view image, for the evidence's ``skin``,
+        ``tip_not_skin`` and ``finger_past_tip``.
     hints : view → ``(2,)`` px where the finger was a frame before (its tip): the mask
         region nearest it is followed (:func:`autolabel.tips.detect_tips`).
     """
@@ -169,6 +150,7 @@ def prepare_frame(
     if bad:
         prep.reason = "tip not found (" + "; ".join(bad) + ")"
         return prep
+    skin, tip_not_skin, tip_width, finger_past_tip = (np.full(len(VIEWS), np.nan) for _ in range(4))
     for j, v in enumerate(VIEWS):
         r = results[v]
         prep.tips[j] = r.tip_uv
@@ -177,25 +159,25 @@ def prepare_frame(
         prep.on_vertex[j] = r.on_vertex
         prep.refined.append(r.refined)
         prep.full.append(r.mask)
-        prep.tip_width[j] = _tip_width(r.refined, prep.tips[j], prep.axes[j], prep.theta[j])
+        tip_width[j] = _tip_width(r.refined, prep.tips[j], prep.axes[j], prep.theta[j])
         if images is not None and v in images and r.refined.any():
             # Per pixel: the refined pixels alone, as one row of an image (row-major, as nonzero).
             finger = np.ascontiguousarray(images[v][r.refined][None])
-            skin = skin_likelihood(finger)[0]
-            prep.skin[j] = float(skin.mean())
+            likelihood = skin_likelihood(finger)[0]
+            skin[j] = float(likelihood.mean())
             ys, xs = np.nonzero(r.refined)
             cap = (xs - prep.tips[j, 0]) ** 2 + (ys - prep.tips[j, 1]) ** 2 <= (TIP_CAP * prep.theta[j]) ** 2
             if cap.any():
-                prep.tip_not_skin[j] = float(np.mean(skin[cap] < NOT_SKIN))
+                tip_not_skin[j] = float(np.mean(likelihood[cap] < NOT_SKIN))
             whole = r.refined if r.mask is None else r.mask
             past = _past_tip(whole, prep.tips[j], prep.axes[j], TIP_CAP * prep.theta[j])
             if len(past):
                 ahead = np.ascontiguousarray(images[v][past[:, 0], past[:, 1]][None])
                 chroma = [cv2.cvtColor(a, cv2.COLOR_RGB2LAB)[0, :, 1:].astype(np.float32) for a in (finger, ahead)]
                 off = np.linalg.norm(chroma[1] - np.median(chroma[0], axis=0), axis=1)
-                prep.finger_past_tip[j] = float(np.mean(off < LIKE_FINGER))
+                finger_past_tip[j] = float(np.mean(off < LIKE_FINGER))
     _, gap = triangulate([rig[v] for v in VIEWS], prep.tips)
-    prep.ray_gap_mm = gap
+    prep.evidence = FrontEvidence(skin, tip_not_skin, tip_width, finger_past_tip, np.asarray(gap))
     return prep
 
 

@@ -21,7 +21,7 @@ from ._progress import StageTimes
 from .conventions import VIEWS
 from .fit import fit_sequence, result_name
 from .meshes import Mesh, MeshArrays
-from .quality import TrackJudgement, judge_track, measure_fits
+from .quality import FrontEvidence, TrackJudgement, judge_track, measure_fits
 from .session import MaskSource, Session
 from .targets import FramePrep, frame_targets, prepare_frame
 
@@ -152,9 +152,7 @@ def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJu
     tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
     quality = settings.quality.for_masks(segmented=not session.has_masks)
     verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, quality, settings.smooth,
-                          session.fps, np.stack([p.skin for p in preps]), np.array([p.ray_gap_mm for p in preps]),
-                          np.stack([p.tip_not_skin for p in preps]), np.stack([p.tip_width for p in preps]),
-                          np.stack([p.finger_past_tip for p in preps]))
+                          session.fps, evidence=FrontEvidence.stack([p.evidence for p in preps]))
     return verdict, fitted, tip_err
 
 

@@ -46,7 +46,7 @@ from autolabel.datasets import load
 from autolabel.fit import USABLE_RESULTS
 from autolabel.geometry import triangulate
 from autolabel.label import LabelSettings, label_sessions
-from autolabel.quality import QualitySettings, judge_track
+from autolabel.quality import FrontEvidence, QualitySettings, judge_track
 from autolabel.rig import load_rig
 
 BAD_MM = 5.0
@@ -124,7 +124,7 @@ def main() -> None:
         sigma = np.full(len(fitted), np.nan)
         for rows, own in tracks:
             v = judge_track(d["tip_fit"][rows], fitted[rows], [failures[i] for i in rows], ious[rows], tip_err[rows],
-                            q, base.smooth, ray_gap_mm=gaps[rows])
+                            q, base.smooth, evidence=FrontEvidence.for_frames(len(rows), ray_gap_mm=gaps[rows]))
             acc = v.accepted
             w = rows[own]
             accepted[w] = acc[own]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autolabel.quality import QualitySettings, judge_track, quality_reasons
+from autolabel.quality import FrontEvidence, QualitySettings, judge_track, quality_reasons
 from autolabel.smooth import SmoothSettings
 
 
@@ -17,6 +17,11 @@ def _judge(tips, q=None, sigma_factor=1.0, fitted=None):
     fitted = np.ones(n, bool) if fitted is None else fitted
     return judge_track(tips, fitted, [""] * n, np.full((n, 2), 0.9), np.full((n, 2), 1.0),
                        q or QualitySettings(), SmoothSettings(sigma_factor=sigma_factor))
+
+
+def _gaps(ray_gaps_mm) -> FrontEvidence:
+    """A track's front-end evidence that knows only its ray gaps ``(N,)``."""
+    return FrontEvidence.for_frames(len(ray_gaps_mm), ray_gap_mm=ray_gaps_mm)
 
 
 def _motion(n=40):
@@ -87,10 +92,10 @@ def test_a_solver_failure_is_rejected_and_relabelled():
 def test_ghosts_and_disagreeing_views_are_rejected():
     q = QualitySettings()
     ok = ((0.9, 0.9), (1.0, 1.0), 0.5, q)
-    assert quality_reasons("", *ok, skin=(0.8, 0.5), ray_gap_mm=1.0) == []
-    (r,) = quality_reasons("", *ok, skin=(0.8, 0.1), ray_gap_mm=1.0)
+    assert quality_reasons("", *ok, evidence=FrontEvidence(skin=(0.8, 0.5), ray_gap_mm=1.0)) == []
+    (r,) = quality_reasons("", *ok, evidence=FrontEvidence(skin=(0.8, 0.1), ray_gap_mm=1.0))
     assert r.startswith("not skin under the top mask")
-    (r,) = quality_reasons("", *ok, skin=(0.8, 0.5), ray_gap_mm=14.0)
+    (r,) = quality_reasons("", *ok, evidence=FrontEvidence(skin=(0.8, 0.5), ray_gap_mm=14.0))
     assert r.startswith("the views' tips do not meet")
     assert quality_reasons("", *ok) == []  # unknown evidence (NaN) passes
     # Through the track: a ghost frame is rejected and its label filled from its neighbours.
@@ -98,8 +103,20 @@ def test_ghosts_and_disagreeing_views_are_rejected():
     track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
     skin = np.full((30, 2), 0.7)
     skin[7] = (0.1, 0.05)
-    v = judge_track(track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0), skin=skin)
+    v = judge_track(track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0),
+                    evidence=FrontEvidence.for_frames(30, skin=skin))
     assert not v.accepted[7] and "not skin" in v.reasons[7][0] and v.accepted[np.arange(30) != 7].all()
+
+
+def test_a_tracks_evidence_is_its_frames_stacked():
+    frames = [FrontEvidence(skin=(0.7, 0.6), ray_gap_mm=float(i)) for i in range(3)]
+    track = FrontEvidence.stack(frames)
+    assert track.skin.shape == (3, 2) and track.ray_gap_mm.shape == (3,) and np.isnan(track.tip_width).all()
+    assert track[1].ray_gap_mm == 1.0 and track[1].skin.tolist() == [0.7, 0.6]
+    known = FrontEvidence.for_frames(3, ray_gap_mm=[0.0, 1.0, 2.0])
+    assert known.skin.shape == (3, 2) and np.isnan(known.skin).all()
+    np.testing.assert_array_equal(known.ray_gap_mm, track.ray_gap_mm)
+    np.testing.assert_array_equal(known.finger_past_tip, track.finger_past_tip)
 
 
 def test_a_fit_passing_among_failures_is_unconfirmed():
@@ -111,22 +128,22 @@ def test_a_fit_passing_among_failures_is_unconfirmed():
     gaps[5:] = 14.0
     gaps[[12, 19]] = 1.0
     ious, errs = np.full((20, 2), 0.9), np.full((20, 2), 1.0)
-    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
+    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, evidence=_gaps(gaps))
     assert v.accepted[:5].all() and not v.accepted[5:].any()
     assert v.reasons[12] == ["unconfirmed: 0 of its 10 fitted neighbours within 5 frames passed their checks "
                              "(fewer than 3)"]
     assert v.reasons[19][0].startswith("unconfirmed: 0 of its 5 fitted")
     # Beside an accepted run, a passing fit is confirmed; with the check off, nothing changes.
     gaps[4:6] = 1.0
-    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, ray_gap_mm=gaps)
+    v = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, evidence=_gaps(gaps))
     assert v.accepted[:6].all() and not v.accepted[12]
     off = judge_track(track, np.ones(20, bool), [""] * 20, ious, errs, QualitySettings(min_confirming=0),
-                      ray_gap_mm=gaps)
+                      evidence=_gaps(gaps))
     assert off.accepted[[12, 19]].all()
     # A lone frame, or one whose only fitted neighbour failed, has too little to go on: it passes.
     one = judge_track(track[:1], np.ones(1, bool), [""], ious[:1], errs[:1])
     assert one.accepted.all()
-    two = judge_track(track[:2], np.ones(2, bool), [""] * 2, ious[:2], errs[:2], ray_gap_mm=np.array([14.0, 1.0]))
+    two = judge_track(track[:2], np.ones(2, bool), [""] * 2, ious[:2], errs[:2], evidence=_gaps(np.array([14.0, 1.0])))
     assert two.accepted.tolist() == [False, True]
 
 
@@ -139,22 +156,22 @@ def test_short_runs_among_failures_need_confirming_neighbours():
     gaps = np.full(32, 14.0)
     gaps[:8] = gaps[14:16] = gaps[22:26] = 1.0
     ious, errs = np.full((32, 2), 0.9), np.full((32, 2), 1.0)
-    v = judge_track(track, np.ones(32, bool), [""] * 32, ious, errs, ray_gap_mm=gaps)
+    v = judge_track(track, np.ones(32, bool), [""] * 32, ious, errs, evidence=_gaps(gaps))
     assert np.flatnonzero(v.accepted).tolist() == [*range(8), 22, 23, 24, 25]
     assert v.reasons[14] == ["unconfirmed: 1 of its 10 fitted neighbours within 5 frames passed their checks "
                              "(fewer than 3)"]
     # min_confirming=1 is the rule that only asks for one passing neighbour: the pair stays.
     one = judge_track(track, np.ones(32, bool), [""] * 32, ious, errs, QualitySettings(min_confirming=1),
-                      ray_gap_mm=gaps)
+                      evidence=_gaps(gaps))
     assert np.flatnonzero(one.accepted).tolist() == [*range(8), 14, 15, 22, 23, 24, 25]
     # Frames not fitted at all (the finger out of view) are no failures: a run of two between
     # them is not questioned.
     fitted = np.zeros(32, bool)
     fitted[14:16] = True
-    alone = judge_track(track, fitted, [""] * 32, ious, errs, ray_gap_mm=np.full(32, 1.0))
+    alone = judge_track(track, fitted, [""] * 32, ious, errs, evidence=_gaps(np.full(32, 1.0)))
     assert np.flatnonzero(alone.accepted).tolist() == [14, 15]
     # Nor is a short track whose fits all pass.
-    short = judge_track(track[:3], np.ones(3, bool), [""] * 3, ious[:3], errs[:3], ray_gap_mm=np.full(3, 1.0))
+    short = judge_track(track[:3], np.ones(3, bool), [""] * 3, ious[:3], errs[:3], evidence=_gaps(np.full(3, 1.0)))
     assert short.accepted.all()
 
 
@@ -191,7 +208,7 @@ def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
     gaps = np.full(30, 1.0)
     gaps[9] = 2.5
     args = (track, np.ones(30, bool), [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0))
-    assert judge_track(*args, q, ray_gap_mm=gaps).accepted.all()
-    made = judge_track(*args, strict, ray_gap_mm=gaps)
+    assert judge_track(*args, q, evidence=_gaps(gaps)).accepted.all()
+    made = judge_track(*args, strict, evidence=_gaps(gaps))
     assert made.reasons[9] == [f"the views' tips do not meet (rays 2.5 mm apart > {q.max_ray_gap_mm_segmented})"]
     assert made.accepted.sum() == 29

@@ -7,6 +7,8 @@ its true finger masks, and a flap drawn past the top view's tip here, by hand: s
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from autolabel import synth
 from autolabel.conventions import VIEWS
 from autolabel.io import read_rgb
 from autolabel.meshes import builtin
-from autolabel.quality import QualitySettings, quality_reasons
+from autolabel.quality import FrontEvidence, QualitySettings, quality_reasons
 from autolabel.session import open_session
 from autolabel.targets import _tip_width, prepare_frame
 
@@ -31,6 +33,15 @@ def frame(tmp_path_factory):
     images = {v: read_rgb(session.path / "views" / v / f"{stem}.png") for v in VIEWS}
     masks = {v: truth.full_mask[i, j] for j, v in enumerate(VIEWS)}
     return session.rig, stem, masks, images
+
+
+#: A fit that passes its own checks: IoUs, 2D tip errors (px), jump (mm).
+FIT_OK = ((0.9, 0.9), (1.0, 1.0), 0.5)
+
+
+def _meeting(prep, **changed) -> FrontEvidence:
+    """The frame's evidence with views whose tips meet (the edits here move one view's tip), and ``changed``."""
+    return dataclasses.replace(prep.evidence, ray_gap_mm=1.0, **changed)
 
 
 def _with_flap(masks, images, tip, axis, colour):
@@ -50,7 +61,7 @@ def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
     rig, stem, masks, images = frame
     mesh = builtin("index")
     good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
-    assert not good.reason and np.all(good.tip_not_skin <= 0.05), good.tip_not_skin
+    assert not good.reason and np.all(good.evidence.tip_not_skin <= 0.05), good.evidence.tip_not_skin
     j = VIEWS.index("top")
     skin_colour = np.median(images["top"][masks["top"]], axis=0).astype(np.uint8)
     for colour, caught in (((205, 205, 200), True), (skin_colour, False)):
@@ -58,16 +69,14 @@ def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
         bad = prepare_frame(stem, m, rig, "right", "index", mesh, images=im)
         # The flap takes the top tip with it, whatever its colour; only its colour tells.
         assert np.linalg.norm(bad.tips[j] - good.tips[j]) > 5
-        assert bad.tip_not_skin[1 - j] == good.tip_not_skin[1 - j]
-        assert (bad.tip_not_skin[j] > 0.5) == caught, (colour, bad.tip_not_skin)
-        fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
-        reasons = quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=True), skin=bad.skin,
-                                  ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin)
-        assert (reasons[:1] == [f"the top mask runs past the finger: {bad.tip_not_skin[j]:.2f} of its tip cap is "
+        caps = bad.evidence.tip_not_skin
+        assert caps[1 - j] == good.evidence.tip_not_skin[1 - j]
+        assert (caps[j] > 0.5) == caught, (colour, caps)
+        reasons = quality_reasons("", *FIT_OK, QualitySettings().for_masks(segmented=True), evidence=_meeting(bad))
+        assert (reasons[:1] == [f"the top mask runs past the finger: {caps[j]:.2f} of its tip cap is "
                                 "not skin (> 0.3)"]) == caught, reasons
         # Masks a session brings are not held to it: rough ones run past the tip.
-        assert quality_reasons("", *fit_ok, QualitySettings().for_masks(segmented=False), skin=bad.skin,
-                               ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin) == []
+        assert quality_reasons("", *FIT_OK, QualitySettings().for_masks(segmented=False), evidence=_meeting(bad)) == []
 
 
 def test_tip_width_of_a_capsule_is_its_closed_form():
@@ -91,7 +100,7 @@ def test_a_mask_ending_in_a_spur_of_the_fingers_colour_is_caught(frame):
     rig, stem, masks, images = frame
     mesh = builtin("index")
     good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
-    assert np.all(good.tip_width >= 0.8), good.tip_width
+    assert np.all(good.evidence.tip_width >= 0.8), good.evidence.tip_width
     j = VIEWS.index("top")
     start, end = (good.tips[j] - 2 * good.axes[j]), (good.tips[j] + 9 * good.axes[j])
     spur = np.zeros(masks["top"].shape, np.uint8)
@@ -102,21 +111,20 @@ def test_a_mask_ending_in_a_spur_of_the_fingers_colour_is_caught(frame):
     bad = prepare_frame(stem, {**masks, "top": masks["top"] | spur}, rig, "right", "index", mesh,
                         images={**images, "top": image})
     assert np.linalg.norm(bad.tips[j] - good.tips[j]) > 5
-    assert bad.tip_width[j] < 0.5 and bad.tip_width[1 - j] >= 0.8, bad.tip_width
-    assert bad.tip_not_skin[j] <= 0.3
-    fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
-    for segmented, want in ((True, [f"the top mask ends in a spur: {bad.tip_width[j]:.2f} of the finger's width "
+    widths = bad.evidence.tip_width
+    assert widths[j] < 0.5 and widths[1 - j] >= 0.8, widths
+    assert bad.evidence.tip_not_skin[j] <= 0.3
+    for segmented, want in ((True, [f"the top mask ends in a spur: {widths[j]:.2f} of the finger's width "
                                      "behind its tip (< 0.65)"]), (False, [])):
         q = QualitySettings().for_masks(segmented=segmented)
-        assert quality_reasons("", *fit_ok, q, skin=bad.skin, ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin,
-                               tip_width=bad.tip_width) == want
+        assert quality_reasons("", *FIT_OK, q, evidence=_meeting(bad)) == want
 
 
 def test_masks_stopping_short_of_the_fingers_end_in_both_views_are_caught(frame):
     rig, stem, masks, images = frame
     mesh = builtin("index")
     good = prepare_frame(stem, masks, rig, "right", "index", mesh, images=images)
-    assert np.all(good.finger_past_tip <= 0.1), good.finger_past_tip
+    assert np.all(good.evidence.finger_past_tip <= 0.1), good.evidence.finger_past_tip
     # Each view's mask cut straight across the finger a third of θ behind its tip; the image
     # still shows the finger's end past the cut.
     short = {}
@@ -126,17 +134,14 @@ def test_masks_stopping_short_of_the_fingers_end_in_both_views_are_caught(frame)
         short[v] = masks[v] & (along < -good.theta[j] / 3)
     bad = prepare_frame(stem, short, rig, "right", "index", mesh, images=images)
     assert not bad.reason and np.all(np.linalg.norm(bad.tips - good.tips, axis=1) > 5), bad.tips - good.tips
-    assert np.all(bad.finger_past_tip > 0.6), bad.finger_past_tip
-    fit_ok = ((0.9, 0.9), (1.0, 1.0), 0.5)
-    past = " and ".join(f"{x:.2f} ({v})" for v, x in zip(VIEWS, bad.finger_past_tip, strict=True))
-    want = (f"both masks stop short of the finger's end: {past} of what lies past their tips looks like the finger "
+    past = bad.evidence.finger_past_tip
+    assert np.all(past > 0.6), past
+    shares = " and ".join(f"{x:.2f} ({v})" for v, x in zip(VIEWS, past, strict=True))
+    want = (f"both masks stop short of the finger's end: {shares} of what lies past their tips looks like the finger "
             "(> 0.35)")
-    def reasons_with(q, past):
-        return quality_reasons("", *fit_ok, q, skin=bad.skin, ray_gap_mm=1.0, tip_not_skin=bad.tip_not_skin,
-                               tip_width=bad.tip_width, finger_past_tip=past)
-
+    one_view = [past[0], good.evidence.finger_past_tip[1]]
     for segmented, reasons in ((True, [want]), (False, [])):
         q = QualitySettings().for_masks(segmented=segmented)
-        assert reasons_with(q, bad.finger_past_tip) == reasons
+        assert quality_reasons("", *FIT_OK, q, evidence=_meeting(bad)) == reasons
         # In one view only, past a right tip, the rest of the hand may be seen: not enough.
-        assert reasons_with(q, np.array([bad.finger_past_tip[0], good.finger_past_tip[1]])) == []
+        assert quality_reasons("", *FIT_OK, q, evidence=_meeting(bad, finger_past_tip=one_view)) == []
