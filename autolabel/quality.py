@@ -453,14 +453,19 @@ def judge_track(
         reasons[worst].append(f"off trend {trends[worst]:.1f} mm ({z[worst] / median:.1f}× the track's median)")
         use[worst] = False
     # A fit that passes beside failures needs passing neighbours to confirm it: the front end
-    # that failed next door is likely wrong here too, only less visibly.
+    # that failed next door is likely wrong here too, only less visibly. A fit left
+    # unconfirmed confirms no other, so this repeats until none is left.
     k, m = quality.trend_half_window, quality.min_confirming
-    passed_around, failed_around = neighbour_verdicts(fitted, use, k)
-    fitted_around = passed_around + failed_around
-    if m > 0:
-        for i in np.flatnonzero(use & (failed_around > 0) & (passed_around < m) & (fitted_around >= 2)):
+    while m > 0:
+        passed_around, failed_around = neighbour_verdicts(fitted, use, k)
+        fitted_around = passed_around + failed_around
+        unconfirmed = np.flatnonzero(use & (failed_around > 0) & (passed_around < m) & (fitted_around >= 2))
+        if not len(unconfirmed):
+            break
+        for i in unconfirmed:
             reasons[i].append(f"unconfirmed: {passed_around[i]} of its {fitted_around[i]} fitted neighbours within "
                               f"{k} frames passed their checks (fewer than {m})")
+        use[unconfirmed] = False
     use &= np.array([not r for r in reasons], bool)
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)

@@ -175,6 +175,26 @@ def test_short_runs_among_failures_need_confirming_neighbours():
     assert short.accepted.all()
 
 
+def test_a_fit_left_unconfirmed_confirms_no_other():
+    # Fits pass at 0-8, fail at 9-13, pass at 14, none at 15-18 (the finger out of a view),
+    # pass at 19-21, none after. 14 has one passing neighbour (19): unconfirmed. 19-21 have
+    # no failed neighbour but 14; once 14 is out, they have 2 passing ones each: out too.
+    t = np.arange(30, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    fitted = np.zeros(30, bool)
+    fitted[:15] = fitted[19:22] = True
+    gaps = np.full(30, 1.0)
+    gaps[9:14] = 14.0
+    v = judge_track(track, fitted, [""] * 30, np.full((30, 2), 0.9), np.full((30, 2), 1.0), evidence=_gaps(gaps))
+    assert np.flatnonzero(v.accepted).tolist() == list(range(9))
+    assert v.reasons[14] == ["unconfirmed: 1 of its 6 fitted neighbours within 5 frames passed their checks "
+                             "(fewer than 3)"]
+    assert v.reasons[19] == ["unconfirmed: 2 of its 3 fitted neighbours within 5 frames passed their checks "
+                             "(fewer than 3)"]
+    assert v.reasons[20] == v.reasons[21] == [
+        "unconfirmed: 1 of its 2 fitted neighbours within 5 frames passed their checks (fewer than 3)"]
+
+
 def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
     # A fit that covers 0.5 of its mask: rough given masks do that with good labels, masks
     # that follow the image's edges (autolabel's segmenters) only when it followed something else.
