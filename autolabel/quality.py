@@ -209,7 +209,10 @@ class QualitySettings:
         built-in segmenter it cost 0 and 2 good labels of 448 and 417
         (``benchmarks/bench_raw.py``). 1 is the rule of before: a fit is unconfirmed only
         when none of its fitted neighbours passed. A fit with fewer than two fitted
-        neighbours has too little to go on and passes.
+        neighbours has too little to go on and passes. A fit left unconfirmed confirms no
+        other: the check repeats until it leaves none (on 4 photoreal sessions it rejects
+        a label 24.9 mm off, at a finger's fast return into view, whose confirmers were
+        themselves unconfirmed, and 2 good ones beside it; on the 32 others no row changed).
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not

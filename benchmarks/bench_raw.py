@@ -156,6 +156,20 @@ accepted (the others lost: 0.4–3.0 mm), median 0.78 → 0.77 mm; seed 0, learn
 lost), median 2.04 → 2.14 mm; the built-in segmenter on seed 11 has 7 of its 415 accepted
 labels (0.3–1.2 mm) below 0.72 in a view. So every set above now has 0 labels > 5 mm.
 
+Run again on another machine (2026-12-24, the same commands and seeds): seeds 0 and 11,
+learned, reproduced row for row (477 and 438 accepted, 0 labels > 5 mm); photoreal did not
+(hold-out IoU 0.80, 10 accepted, **1 label > 5 mm**: left index, 24.9 mm, the first frame
+after the finger comes back into the top view at 74 mm a frame, motion blur along the finger;
+both 2D tips 10–21 px off and the views agreeing). It passed the confirmation check on the
+strength of a neighbour five frames back (8 mm off) that was itself unconfirmed. The check
+now repeats until it leaves no fit unconfirmed: photoreal **1 → 0**, 10 → 7 accepted (the
+two others lost: 2.3 and 1.7 mm), median 2.47 → 2.61 mm; seeds 0 and 11: no row changed.
+Training 1,500 steps instead of 600 tried again with every check above (the same sessions,
+masks and seed): photoreal 7 → 28 accepted (39 % of the finger frames), mask IoU 0.50–0.83 →
+0.73–0.86, median 2.61 → 1.60 mm, but **3 labels > 5 mm** (5.1–8.2 mm: a rear tip 9–17 px
+off that both views agree on); seed 0 **0 → 9 labels > 5 mm** (7 in the desk right thumb),
+477 → 453 accepted. So the default stays at 600 steps.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
