@@ -212,7 +212,8 @@ class QualitySettings:
         neighbours has too little to go on and passes. A fit left unconfirmed confirms no
         other: the check repeats until it leaves none (on 4 photoreal sessions it rejects
         a label 24.9 mm off, at a finger's fast return into view, whose confirmers were
-        themselves unconfirmed, and 2 good ones beside it; on the 32 others no row changed).
+        themselves unconfirmed, and 2 good ones beside it; on the 32 others, learned, and 16
+        with the built-in segmenter, no row changed).
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not

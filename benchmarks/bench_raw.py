@@ -163,7 +163,8 @@ after the finger comes back into the top view at 74 mm a frame, motion blur alon
 both 2D tips 10–21 px off and the views agreeing). It passed the confirmation check on the
 strength of a neighbour five frames back (8 mm off) that was itself unconfirmed. The check
 now repeats until it leaves no fit unconfirmed: photoreal **1 → 0**, 10 → 7 accepted (the
-two others lost: 2.3 and 1.7 mm), median 2.47 → 2.61 mm; seeds 0 and 11: no row changed.
+two others lost: 2.3 and 1.7 mm), median 2.47 → 2.61 mm; seeds 0 and 11 learned, and seed
+0 with the built-in segmenter (446 accepted): no row changed.
 Training 1,500 steps instead of 600 tried again with every check above (the same sessions,
 masks and seed): photoreal 7 → 28 accepted (39 % of the finger frames), mask IoU 0.50–0.83 →
 0.73–0.86, median 2.61 → 1.60 mm, but **3 labels > 5 mm** (5.1–8.2 mm: a rear tip 9–17 px
