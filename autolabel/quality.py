@@ -81,7 +81,8 @@ class FrontEvidence:
     @classmethod
     def for_frames(cls, n: int, **known) -> FrontEvidence:
         """Evidence of ``n`` frames: the fields given in ``known`` (``(N, V)``, ray gaps ``(N,)``), NaN the others."""
-        unknown = {f.name: np.full((n, *np.shape(f.default_factory())), np.nan)  # type: ignore[misc]
+        one = cls()
+        unknown = {f.name: np.full((n, *getattr(one, f.name).shape), np.nan)
                    for f in dataclasses.fields(cls) if f.name not in known}
         return cls(**unknown, **known)
 
@@ -470,7 +471,6 @@ def judge_track(
             reasons[i].append(f"unconfirmed: {passed_around[i]} of its {fitted_around[i]} fitted neighbours within "
                               f"{k} frames passed their checks (fewer than {m})")
         use[unconfirmed] = False
-    use &= np.array([not r for r in reasons], bool)
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)
     sigma = smooth.sigma_factor * noise_sigma(tips, use)
