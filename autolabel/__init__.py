@@ -34,6 +34,7 @@ _EXPORTS = {
     "Session": "session",
     "TipSettings": "tips",
     "builtin": "meshes",
+    "enable_compilation_cache": "cache",
     "iter_batches": "datasets",
     "label_sessions": "label",
     "load": "datasets",
@@ -45,11 +46,12 @@ _EXPORTS = {
 
 __all__ = [
     "AutolabelError", "Camera", "FitSettings", "LabelSettings", "Mesh", "PhoneGeometry", "Pose", "QualitySettings",
-    "Rig", "RunSettings", "Session", "TipSettings", "__version__", "builtin", "iter_batches", "label_sessions", "load",
-    "load_mesh", "load_rig", "make_session", "open_session",
+    "Rig", "RunSettings", "Session", "TipSettings", "__version__", "builtin", "enable_compilation_cache",
+    "iter_batches", "label_sessions", "load", "load_mesh", "load_rig", "make_session", "open_session",
 ]
 
 if TYPE_CHECKING:
+    from .cache import enable_compilation_cache
     from .datasets import iter_batches, load
     from .errors import AutolabelError
     from .fit import FitSettings

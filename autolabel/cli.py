@@ -17,15 +17,6 @@ from pathlib import Path
 from typing import Any
 
 
-def _enable_compilation_cache() -> None:
-    """Persist XLA compilations between runs (a new process then skips most compile time)."""
-    import jax
-
-    cache = os.environ.get("AUTOLABEL_CACHE") or str(Path.home() / ".cache" / "autolabel" / "jax")
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
-
 def _label_settings(args):
     """Return the run's settings: defaults (or --settings-from), then --config, then the options given."""
     from .config import resolve
@@ -520,12 +511,13 @@ def _log_level(args) -> str:
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``) and return the exit status."""
     from ._progress import console_logging
+    from .cache import enable_compilation_cache
     from .errors import AutolabelError, DatasetError
     from .parallel import WorkerError
 
     args = build_parser().parse_args(argv)
     with console_logging(_log_level(args)):
-        _enable_compilation_cache()
+        enable_compilation_cache()
         try:
             return args.func(args)
         except (AutolabelError, OSError, WorkerError) as e:

@@ -29,6 +29,7 @@ import numpy as np
 from . import __version__
 from . import settings as _settings
 from ._progress import CountProgress, StageTimes, progress_bar
+from .cache import enable_compilation_cache
 from .conventions import VIEWS
 from .datasets import DatasetWriter, assign_session_ids, make_row, mesh_metadata, metadata, session_id_of
 from .errors import AutolabelError, SessionError, SettingsError
@@ -387,6 +388,8 @@ def label_sessions(
     arrives; the rows are the same whoever labels them. With ``jobs`` other than 1, a script
     that calls this must guard its own work with ``if __name__ == "__main__":`` (worker
     processes are spawned, and import the script).
+    Compilations are cached on disk for the next process
+    (:func:`~autolabel.cache.enable_compilation_cache`, unless JAX is configured with a cache).
 
     Parameters
     ----------
@@ -416,6 +419,7 @@ def label_sessions(
     """
     from .parallel import label_chunks
 
+    enable_compilation_cache()  # before the workers copy this process's JAX set-up
     t0 = time.perf_counter()
     times = StageTimes()
     failures: dict[str, str] = {}

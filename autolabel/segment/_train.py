@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, UInt8
 
+from ..cache import enable_compilation_cache
 from ..conventions import VIEWS
 from ..errors import MaskError, ModelError, SessionError, SettingsError
 from ..io import list_images, read_rgb
@@ -440,7 +441,8 @@ def train_segmenter(
     Minimises :func:`segmentation_loss` with Adam (optax; warm-up and cosine decay,
     :class:`TrainSettings`) on batches drawn with replacement from the training samples and
     augmented (:func:`augment`); then measures the IoU on the held-out frames
-    (:func:`holdout_split`) at the views' own resolution.
+    (:func:`holdout_split`) at the views' own resolution. The compiled step is cached on disk
+    for the next process (:func:`~autolabel.cache.enable_compilation_cache`).
 
     Parameters
     ----------
@@ -460,6 +462,7 @@ def train_segmenter(
     """
     if not samples:
         raise SessionError("no samples to train a segmenter on")
+    enable_compilation_cache()
     views = tuple(v for v in VIEWS if any(s.view == v for s in samples))
     views += tuple(sorted({s.view for s in samples} - set(views)))
     if start is not None:
