@@ -67,10 +67,17 @@ class SolverSettings:
     ----------
     method : ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"bfgs"`` or ``"gd"``
         (gradient descent, as in the paper).
-    max_steps : step limit of each stage. In float32, Levenberg–Marquardt typically sits at
-        its minimum after ~5 accepted steps and then only refuses steps, so the Cauchy
-        tolerances may never be met; the limit then ends the stage, with the best iterate
-        (``max_steps_reached``, usable).
+    max_steps : step limit of each stage; a stage that reaches it keeps its best iterate
+        (``max_steps_reached``, usable). Levenberg–Marquardt refuses hardly any step here:
+        traced on a noisy 16-frame session (2026-12-24), every step was accepted and the
+        damping fell 3.5× a step (the quadratic model never over-predicted), yet the steps
+        shrank only 0.7–0.8× a step. Far from the optimum, the silhouette term grows about
+        linearly with the offset (the mismatched area), while its Gauss–Newton model sees
+        only the blurred edge: along the Gauss–Newton step the loss kept falling to 3× its
+        length (the Jacobian matched central differences to 0.1 %). Stopping after refused
+        steps therefore never fired, and a search that stretched the Newton step up to 2×,
+        4× or 8× where the loss fell faster than modelled took 0.87–1.71× the steps
+        (``bench_fit.py``, 30 frames, 4 combos); neither was kept.
     rtol, atol : optimistix's Cauchy tolerances on the step (rad, mm) and on the change of
         the residuals. 3e-2 stops a stage once a step moves the pose by less than ~2° and
         0.03 mm: on synthetic sessions that gave the tip errors of 1e-3 in half the steps.

@@ -16,7 +16,11 @@ then timed). Variants, all against the default settings (``base``: Levenberg–M
 two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper
 weight map, matched target, runs of 16 frames):
 
-* solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent);
+* solvers: ``gn`` (Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent). Two runs
+  (2026-12-24, 30 frames, 4 combos): ``gn`` took the same steps as the base to 0.1 a frame,
+  every tip median within 0.01 mm, and fitted 1.27–1.28× as fast on clean masks but
+  0.99–1.05× on noisy ones; Levenberg–Marquardt's damping stays the default for the cold
+  frames' far starts;
 * ``cold``: ``restart_every=1``, every frame from its geometric initialisation;
 * ``rescore=all``: ``rescore_margin=0``, every frame's start hypotheses scored (by default
   a frame that follows a usable fit scores them only where its warm start is in doubt,
