@@ -3,10 +3,12 @@
 Each frame's unknown is a tangent ``δ = (δω, δt)`` around a start pose, applied by
 :meth:`autolabel.rasterizer.Pose.retract` about the mesh's tip vertex, so rotation and
 translation stay decoupled and the 6 unknowns are well scaled (rad, mm). The loss (5) is
-a sum of squares (:class:`~autolabel.losses.FitProblem`), so Levenberg–Marquardt (default)
-or Gauss–Newton solve it with forward-mode Jacobians (6 tangents against thousands of
-residuals); BFGS and plain gradient descent (the paper's) minimise the scalar instead, for
-comparison.
+a sum of squares (:class:`~autolabel.losses.FitProblem`), so Gauss–Newton methods solve it
+with forward-mode Jacobians (6 tangents against thousands of residuals): by default with
+step lengths from the curvature the last step met (:class:`CurvatureStep`; a silhouette
+loss is flatter than its Gauss–Newton model far from the optimum), else Levenberg–Marquardt
+or plain Gauss–Newton; BFGS and plain gradient descent (the paper's) minimise the scalar
+instead, for comparison.
 
 A solve runs in two stages (:class:`StageSettings`): first with the tip term (β), which
 pulls the mesh into the basin quickly; then with ``beta_final``, which removes most of the
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import equinox as eqx
@@ -43,11 +46,11 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings, so3_log
 
 __all__ = [
-    "RESULT_NAMES", "FitOutput", "FitSettings", "FrameTargets", "SolverSettings", "StageSettings", "TrackingSettings",
-    "best_start", "fit_sequence", "result_name", "solve_frame", "stack",
+    "RESULT_NAMES", "CurvatureStep", "FitOutput", "FitSettings", "FrameTargets", "SolverSettings", "StageSettings",
+    "TrackingSettings", "best_start", "fit_sequence", "result_name", "solve_frame", "stack",
 ]
 
-SOLVERS = ("lm", "gn", "bfgs", "gd")
+SOLVERS = ("scaled-gn", "lm", "gn", "bfgs", "gd")
 
 #: Solver outcomes by code (:attr:`FitOutput.result`); ``-1`` is "not fitted", and a code
 #: past the end an outcome that this list does not name.
@@ -65,19 +68,18 @@ class SolverSettings:
 
     Attributes
     ----------
-    method : ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"bfgs"`` or ``"gd"``
-        (gradient descent, as in the paper).
+    method : ``"scaled-gn"`` (Gauss–Newton steps lengthened or shortened by the curvature
+        that the last step met, :class:`CurvatureStep`), ``"lm"`` (Levenberg–Marquardt),
+        ``"gn"`` (Gauss–Newton), ``"bfgs"`` or ``"gd"`` (gradient descent, as in the paper).
     max_steps : step limit of each stage; a stage that reaches it keeps its best iterate
-        (``max_steps_reached``, usable). Levenberg–Marquardt refuses hardly any step here:
-        traced on a noisy 16-frame session (2026-12-24), every step was accepted and the
-        damping fell 3.5× a step (the quadratic model never over-predicted), yet the steps
-        shrank only 0.7–0.8× a step. Far from the optimum, the silhouette term grows about
-        linearly with the offset (the mismatched area), while its Gauss–Newton model sees
-        only the blurred edge: along the Gauss–Newton step the loss kept falling to 3× its
-        length (the Jacobian matched central differences to 0.1 %). Stopping after refused
-        steps therefore never fired, and a search that stretched the Newton step up to 2×,
-        4× or 8× where the loss fell faster than modelled took 0.87–1.71× the steps
-        (``bench_fit.py``, 30 frames, 4 combos); neither was kept.
+        (``max_steps_reached``, usable). Levenberg–Marquardt (the default until 2026-12-24)
+        refuses hardly any step here: traced on a noisy 16-frame session, every step was
+        accepted and the damping fell 3.5× a step, yet the steps shrank only 0.7–0.8× a
+        step, because along the Gauss–Newton step the loss kept falling to 3× its length
+        (the Jacobian matched central differences to 0.1 %). Stopping after refused steps
+        therefore never fired; doubling the step while the loss fell faster than modelled
+        (up to 2×, 4×, 8×) took 0.87–1.71× the steps; :class:`CurvatureStep` took 0.84×
+        (clean masks) and 0.79× (noisy) on ``bench_fit.py``'s sessions.
     rtol, atol : optimistix's Cauchy tolerances on the step (rad, mm) and on the change of
         the residuals. 3e-2 stops a stage once a step moves the pose by less than ~2° and
         0.03 mm: on synthetic sessions that gave the tip errors of 1e-3 in half the steps.
@@ -93,14 +95,16 @@ class SolverSettings:
         thumb 1.7° → 3.2° median; with exact targets, 3.6° on a right index), so it is
         not the default.
     learning_rate : gradient descent's step size.
+    max_step_scale : ``"scaled-gn"``: the longest step, as a multiple of the Gauss–Newton step.
     """
 
-    method: str = "lm"
+    method: str = "scaled-gn"
     max_steps: int = 15
     rtol: float = 3e-2
     atol: float = 3e-2
     residual_norm: str = "max"
     learning_rate: float = 1e-5
+    max_step_scale: float = 2.0
 
     def __post_init__(self):
         if self.method not in SOLVERS:
@@ -109,6 +113,8 @@ class SolverSettings:
             raise SettingsError(f"residual_norm must be 'rms' or 'max', got {self.residual_norm!r}")
         if self.max_steps < 1:
             raise SettingsError(f"max_steps must be at least 1, got {self.max_steps}")
+        if not self.max_step_scale >= 1.0:
+            raise SettingsError(f"max_step_scale must be at least 1, got {self.max_step_scale}")
 
 
 @dataclass(frozen=True)
@@ -277,9 +283,65 @@ def _cauchy_norm(residual_norm: str):
     return norm
 
 
+class _ScaleState(eqx.Module):
+    scale: jax.Array
+
+
+class CurvatureStep(optx.AbstractSearch):
+    """A step-length search for Gauss–Newton: the next step's length from the curvature the last one met.
+
+    Far from the optimum a silhouette loss grows about linearly with the offset (the
+    mismatched area) while its Gauss–Newton model, which sees only the blurred edge, is a
+    steep parabola: the Newton step then falls short, and the loss keeps falling to several
+    times its length. After each step, a parabola through the loss before it, its slope
+    ``gᵀΔ`` and the loss after it gives the step's best multiple ``t* = −gᵀΔ / (2 b)``
+    (``b`` the parabola's curvature term); the next step is the Newton step times the last
+    scale times ``t*``, within ``[1/2, max_scale]``. A step that raised the loss is refused
+    and retried shorter (×``t*`` within ``[0.1, 0.5]``). No extra evaluation: each step costs
+    one residual-and-Jacobian evaluation, as a Levenberg–Marquardt step does.
+    """
+
+    max_scale: float = 2.0
+
+    def init(self, y, f_info_struct) -> _ScaleState:
+        """Start at the Newton step's own length."""
+        return _ScaleState(jnp.array(1.0))
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state: _ScaleState):
+        """Return ``(next scale, whether y_eval is accepted, result, state)`` (optimistix's search protocol)."""
+        y_diff = jax.tree.map(lambda a, b: a - b, y_eval, y)
+        slope = f_info.compute_grad_dot(y_diff)  # the loss's change to first order
+        change = f_eval_info.as_min() - f_info.as_min()
+        curvature = change - slope
+        best = jnp.where(curvature > 0, -slope / (2 * jnp.maximum(curvature, 1e-30)), self.max_scale)
+        accept = first_step | (change <= 0)
+        scale = jnp.where(accept, jnp.clip(state.scale * best, 0.5, self.max_scale),
+                          state.scale * jnp.clip(best, 0.1, 0.5))
+        scale = jnp.where(first_step, 1.0, scale)
+        return scale, accept, optx.RESULTS.successful, _ScaleState(scale)
+
+
+def _silent(**_) -> None:
+    pass
+
+
+class _ScaledGaussNewton(optx.AbstractGaussNewton):
+    """Gauss–Newton directions (Cholesky of ``JᵀJ``) with :class:`CurvatureStep` lengths."""
+
+    rtol: float
+    atol: float
+    norm: Callable = eqx.field(static=True)
+    descent: optx.NewtonDescent
+    search: CurvatureStep
+    verbose: Callable = eqx.field(static=True, default=_silent)
+
+
 def _solver(settings: SolverSettings):
     cholesky = lx.Normal(lx.Cholesky())
     norm = _cauchy_norm(settings.residual_norm)
+    if settings.method == "scaled-gn":
+        return _ScaledGaussNewton(settings.rtol, settings.atol, norm, optx.NewtonDescent(linear_solver=cholesky),
+                                  CurvatureStep(settings.max_step_scale))
     if settings.method == "lm":
         return optx.LevenbergMarquardt(settings.rtol, settings.atol, norm=norm, linear_solver=cholesky)
     if settings.method == "gn":
@@ -341,7 +403,7 @@ def solve_frame(
         methods, which hold them already).
     """
     method = settings.solver.method
-    least_squares = method in ("lm", "gn")
+    least_squares = method in ("scaled-gn", "lm", "gn")
     solver = _solver(settings.solver)
     tr = settings.tracking
     weights = jnp.asarray([tr.prior_per_rad2] * 3 + [tr.prior_per_mm2] * 3, jnp.float32)

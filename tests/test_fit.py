@@ -216,6 +216,38 @@ def test_dense_jacobian_wrapper_is_exact_and_leaves_solves_unchanged():
     np.testing.assert_allclose(b.value, [0.3, -0.2, 0.1, 0.5, -0.4, 0.2], atol=1e-3)
 
 
+@pytest.mark.parametrize("start", [-20.0, 30.0, -3.0, 12.0, 7.5])
+def test_curvature_steps_cross_a_soft_edge_in_fewer_steps_than_gauss_newton(start):
+    # One soft silhouette edge at y over a row of pixels, against a sharp target edge at 7.3:
+    # the loss grows about linearly with the offset, as a silhouette's does. The pixels' soft
+    # values are symmetric about the edge, so the least-squares optimum is the midpoint
+    # between the pixels on either side of 7.3, 7.5 (closed form).
+    x = jnp.arange(-40.0, 40.0)
+    target = (x < 7.3).astype(jnp.float32)
+
+    def fn(y, _):
+        return jax.nn.sigmoid(y[0] - x) - target
+
+    settings = fit.SolverSettings(rtol=1e-3, atol=1e-3)
+    assert settings.method == "scaled-gn"
+    ours = optx.least_squares(fn, fit._solver(settings), jnp.array([start]), None, max_steps=100, throw=False)
+    gauss_newton = optx.least_squares(fn, optx.GaussNewton(1e-3, 1e-3), jnp.array([start]), None, max_steps=100,
+                                      throw=False)
+    assert ours.result == optx.RESULTS.successful
+    assert float(ours.value[0]) == pytest.approx(7.5, abs=2e-3)
+    if abs(start - 7.5) > 4:  # far out, where Gauss-Newton's steps fall short
+        assert int(ours.stats["num_steps"]) < 0.75 * int(gauss_newton.stats["num_steps"])
+    else:  # near (or at) the optimum it stops as soon as Gauss-Newton does
+        assert int(ours.stats["num_steps"]) <= int(gauss_newton.stats["num_steps"]) + 1
+
+
+def test_settings_reject_a_step_scale_below_one():
+    from autolabel.errors import SettingsError
+
+    with pytest.raises(SettingsError):
+        fit.SolverSettings(max_step_scale=0.5)
+
+
 def test_reported_loss_is_the_final_stage_loss_at_the_pose(runs):
     # The loss comes from the solver's last residuals; it must be the loss (5) at the pose.
     loss_settings = SETTINGS.stage_losses()[-1]
