@@ -26,8 +26,8 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "judge_track", "measure_fits", "neighbour_jumps",
-           "neighbour_verdicts", "quality_reasons", "touch_reasons"]
+__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "beside_a_pass", "judge_track", "measure_fits",
+           "neighbour_jumps", "neighbour_verdicts", "quality_reasons", "touch_reasons"]
 
 
 def _unknown_per_view() -> np.ndarray:
@@ -214,7 +214,12 @@ class QualitySettings:
         other: the check repeats until it leaves none (on 4 photoreal sessions it rejects
         a label 24.9 mm off, at a finger's fast return into view, whose confirmers were
         themselves unconfirmed, and 2 good ones beside it; on the 32 others, learned, and 16
-        with the built-in segmenter, no row changed).
+        with the built-in segmenter, no row changed). Nor is a fit confirmed whose nearest
+        fitted neighbours, before and after, both failed (:func:`beside_a_pass`), however
+        many pass further away: with the ``scaled-gn`` solver, a label 5.3 mm off at a
+        session's last frame, after two failures, had 3 passing neighbours 3–5 frames back;
+        the rule rejected it and 3 good labels of 478 (learned, 16 sessions) and 1 of 445
+        (built-in), and no photoreal one.
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not
@@ -317,6 +322,26 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
         return total[hi] - total[lo] - x
 
     return around(passed), around(failed)
+
+
+def beside_a_pass(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
+    """Per frame, whether the nearest fitted frame before it or the one after it passed.
+
+    Only fitted frames within ``half_window`` count; a frame with none there is False.
+    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames; returns ``(N,)`` bool.
+    """
+    fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
+    n = len(fitted)
+    i = np.arange(n)
+    marks = np.where(fitted, i, -1)
+    before = np.concatenate([[-1], np.maximum.accumulate(marks)[:-1]]) if n else marks
+    marks = np.where(fitted, i, n)
+    after = np.concatenate([np.minimum.accumulate(marks[::-1])[::-1][1:], [n]]) if n else marks
+    ok = np.zeros(n, bool)
+    for nearest, there in ((before, before >= 0), (after, after < n)):
+        near = there & (np.abs(nearest - i) <= half_window)
+        ok |= near & passed[np.clip(nearest, 0, max(n - 1, 0))]
+    return ok
 
 
 def quality_reasons(
@@ -464,12 +489,17 @@ def judge_track(
     while m > 0:
         passed_around, failed_around = neighbour_verdicts(fitted, use, k)
         fitted_around = passed_around + failed_around
-        unconfirmed = np.flatnonzero(use & (failed_around > 0) & (passed_around < m) & (fitted_around >= 2))
+        alone = ~beside_a_pass(fitted, use, k)
+        doubted = use & (failed_around > 0) & (fitted_around >= 2)
+        unconfirmed = np.flatnonzero(doubted & ((passed_around < m) | alone))
         if not len(unconfirmed):
             break
         for i in unconfirmed:
-            reasons[i].append(f"unconfirmed: {passed_around[i]} of its {fitted_around[i]} fitted neighbours within "
-                              f"{k} frames passed their checks (fewer than {m})")
+            if passed_around[i] < m:
+                reasons[i].append(f"unconfirmed: {passed_around[i]} of its {fitted_around[i]} fitted neighbours "
+                                  f"within {k} frames passed their checks (fewer than {m})")
+            else:
+                reasons[i].append("unconfirmed: its nearest fitted neighbours, before and after, failed their checks")
         use[unconfirmed] = False
     h = choose_half_window(tips, use, smooth)
     labels = np.where(fitted[:, None], smooth_track(tips, use, h, smooth.order, fill=True), tips)

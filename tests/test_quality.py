@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autolabel.quality import FrontEvidence, QualitySettings, judge_track, quality_reasons
+from autolabel.quality import FrontEvidence, QualitySettings, beside_a_pass, judge_track, quality_reasons
 from autolabel.smooth import SmoothSettings
 
 
@@ -193,6 +193,37 @@ def test_a_fit_left_unconfirmed_confirms_no_other():
                              "(fewer than 3)"]
     assert v.reasons[20] == v.reasons[21] == [
         "unconfirmed: 1 of its 2 fitted neighbours within 5 frames passed their checks (fewer than 3)"]
+
+
+def test_a_fit_whose_nearest_neighbours_failed_is_unconfirmed():
+    # 48 frames: fits pass at 0-44, fail at 45-46 (ray gap), pass at 47, the last. 47 has 3
+    # passing neighbours within 5 frames (42-44), enough by count; but the two frames next
+    # to it failed and there is none after it: nothing close confirms it.
+    t = np.arange(48, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    gaps = np.full(48, 1.0)
+    gaps[45:47] = 14.0
+    v = judge_track(track, np.ones(48, bool), [""] * 48, np.full((48, 2), 0.9), np.full((48, 2), 1.0),
+                    evidence=_gaps(gaps))
+    assert np.flatnonzero(v.accepted).tolist() == list(range(45))
+    assert v.reasons[47] == ["unconfirmed: its nearest fitted neighbours, before and after, failed their checks"]
+    # With a passing fit after it, the same frame is confirmed.
+    gaps = np.concatenate([gaps, [1.0]])
+    track = np.concatenate([track, track[-1:] + 1.0])
+    v = judge_track(track, np.ones(49, bool), [""] * 49, np.full((49, 2), 0.9), np.full((49, 2), 1.0),
+                    evidence=_gaps(gaps))
+    assert v.accepted[47] and v.accepted[48]
+
+
+def test_beside_a_pass_looks_at_the_nearest_fitted_frame_on_each_side():
+    fitted = np.array([1, 1, 1, 1, 1, 1, 0, 1, 1], bool)
+    passed = np.array([1, 1, 1, 0, 0, 1, 0, 0, 1], bool)
+    # 5: its nearest fitted frames are 4 and 7 (6 has no fit), both failed; 8: 7 failed, none after.
+    assert beside_a_pass(fitted, passed, 5).astype(int).tolist() == [1, 1, 1, 1, 1, 0, 1, 1, 0]
+    # A nearest fitted frame beyond the half window does not count.
+    fitted = np.array([1, 0, 0, 1], bool)
+    assert beside_a_pass(fitted, np.ones(4, bool), 2).tolist() == [False, True, True, False]
+    assert beside_a_pass(np.zeros(0, bool), np.zeros(0, bool), 5).shape == (0,)
 
 
 def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
