@@ -11,18 +11,25 @@ does. A cache that the caller has configured for JAX is kept as it is.
 
 Where: ``$AUTOLABEL_CACHE``, else ``~/.cache/autolabel/jax``; ``AUTOLABEL_CACHE=off``
 turns the cache off. Entries are keyed by the computation, the JAX and XLA versions and
-the device, so a stale entry is never used, only left behind.
+the device, so a stale entry is never used, only left behind; but not by the cores the
+compiling process could use, while XLA splits a CPU computation into as many parallel
+tasks as its thread pool has threads. An executable compiled by a one-core worker
+(``--jobs 2`` on two cores) and loaded by a process with two cores ran the fit 1.3× slower
+(83.7 against 64.2 ms a frame, 64 noisy frames, 2026-12-24). So each core count has a
+folder of its own in the cache: ``<cache>/<N>-cores``.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
-__all__ = ["default_cache_dir", "enable_compilation_cache"]
+__all__ = ["default_cache_dir", "enable_compilation_cache", "usable_cores"]
 
 #: Values of ``AUTOLABEL_CACHE`` that turn the cache off.
 OFF = ("off", "none", "0")
+_PER_CORES = re.compile(r"^\d+-cores$")
 
 
 def default_cache_dir() -> Path | None:
@@ -33,14 +40,29 @@ def default_cache_dir() -> Path | None:
     return Path(value).expanduser() if value else Path.home() / ".cache" / "autolabel" / "jax"
 
 
-def enable_compilation_cache(directory: str | os.PathLike | None = None) -> Path | None:
+def usable_cores() -> int:
+    """Return the cores this process may run on (its CPU affinity), which XLA sizes its thread pool by."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def cache_root(folder: str | os.PathLike) -> Path | None:
+    """Return the cache that ``folder`` is one core count's part of (``<cache>/<N>-cores``), or None if it is not."""
+    folder = Path(folder)
+    return folder.parent if _PER_CORES.match(folder.name) else None
+
+
+def enable_compilation_cache(directory: str | os.PathLike | None = None, cores: int | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache in ``directory``; return the folder in use (None: off).
 
     Parameters
     ----------
-    directory : the cache folder. ``None``: the folder JAX is already configured with, if
-        any (``jax_compilation_cache_dir``, ``JAX_COMPILATION_CACHE_DIR``), else
+    directory : the cache. ``None``: the folder JAX is already configured with, if any
+        (``jax_compilation_cache_dir``, ``JAX_COMPILATION_CACHE_DIR``: used as it is), else
         :func:`default_cache_dir`.
+    cores : the cores that this process's XLA compiles for (default :func:`usable_cores`):
+        the entries go to ``<directory>/<cores>-cores``.
 
     Every compilation is then cached, however short (``jax_persistent_cache_min_compile_time_secs``
     0): a session's many sub-second compilations add up to seconds. It takes effect even
@@ -56,10 +78,10 @@ def enable_compilation_cache(directory: str | os.PathLike | None = None) -> Path
         directory = default_cache_dir()
         if directory is None:
             return None
-    directory = Path(directory)
-    if configured != str(directory):
-        jax.config.update("jax_compilation_cache_dir", str(directory))
+    folder = Path(directory) / f"{cores or usable_cores()}-cores"
+    if configured != str(folder):
+        jax.config.update("jax_compilation_cache_dir", str(folder))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         # A cache that JAX has opened keeps its folder until reset.
         compilation_cache.reset_cache()
-    return directory
+    return folder

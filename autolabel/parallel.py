@@ -48,6 +48,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from .cache import cache_root, usable_cores
 from .errors import AutolabelError
 
 __all__ = ["ChunkStream", "WorkerError", "WorkerSetup", "label_chunks", "plan_workers"]
@@ -107,10 +108,14 @@ def set_up_worker(setup: WorkerSetup) -> None:
 
     if setup.device == "cpu":
         jax.config.update("jax_platforms", "cpu")
-    if setup.cache_dir:
-        jax.config.update("jax_compilation_cache_dir", setup.cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", setup.cache_min_s)
     allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if setup.cache_dir:
+        # autolabel's cache keeps a folder per core count (XLA compiles for its thread pool's size).
+        root = cache_root(setup.cache_dir)
+        cores = usable_cores() if setup.threads is None else min(setup.threads, usable_cores())
+        jax.config.update("jax_compilation_cache_dir",
+                          setup.cache_dir if root is None else str(root / f"{cores}-cores"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", setup.cache_min_s)
     if setup.threads is not None and allowed is not None and len(allowed) > setup.threads:
         # XLA sizes its CPU thread pool by the cores allowed when its client starts.
         os.sched_setaffinity(0, sorted(allowed)[: setup.threads])
@@ -436,10 +441,6 @@ class _Ray:
 # ----------------------------------------------------------------------------- scheduling
 
 
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def _pieces(pending: Sequence[tuple[int, int]]) -> list[deque[tuple[int, int]]]:
     """Group the pending chunks into runs of consecutive chunks of one session, largest first."""
     pieces: list[deque[tuple[int, int]]] = []
@@ -509,11 +510,11 @@ class ChunkStream:
         else:
             import jax
 
-            default = _cores() if jax.default_backend() == "cpu" or run.device == "cpu" else 1
+            default = usable_cores() if jax.default_backend() == "cpu" or run.device == "cpu" else 1
             n = plan_workers(job, pending, run.jobs or default)
             if n == 1:
                 return _Serial(job, run.device), [0]
-            threads = run.threads or max(1, _cores() // n)
+            threads = run.threads or max(1, usable_cores() // n)
             pool = _Processes(job, WorkerSetup.here(threads, run.device))
         logger.info("labelling on %d %s", n, pool.kind)
         return pool, pool.start(n)

@@ -12,6 +12,7 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 ms per frame in each stage.
 
     python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1] [--repeat 1]
+                                      [--noise]
 
 Measured (2026-12-16, 2-core CPU, ``--short 64 --long 256``): 7.58 frames/s marginal with the
 CLI's default (two workers, the session split between them), 4.41 with ``--jobs 1``; in this
@@ -66,8 +67,8 @@ import jax
 import numpy as np
 
 from autolabel import synth
+from autolabel.cache import usable_cores
 from autolabel.label import LabelSettings, RunSettings, label_sessions
-from autolabel.parallel import _cores
 
 TARGET_FPS = 50.0
 
@@ -115,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lanes", type=int, default=1)
     ap.add_argument("--jobs", default="default,1",
                     help="comma-separated --jobs values this checkout's CLI is timed with (default: its own default)")
+    ap.add_argument("--noise", action="store_true",
+                    help="masks with a segmenter's kind of errors (synth.MaskNoise), as most users' masks have")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds; each times every row once, in turn, so that drifts of the machine's speed hit "
                          "all rows alike (the median is reported)")
@@ -123,17 +126,18 @@ def main(argv=None) -> int:
     # A session is split between workers only in pieces of at least this many frames; a short session
     # with fewer workers than the long one would put the extra workers' start-up into the difference.
     split = 2 * LabelSettings().fit.tracking.restart_every
-    workers = max(j or _cores() for j in jobs)  # the CLI's default: one worker per core
+    workers = max(j or usable_cores() for j in jobs)  # the CLI's default: one worker per core
     if args.short < workers * split:
         print(f"note: --short {args.short} keeps fewer than {workers} workers busy (pieces of at least {split} "
               f"frames): the marginal rates of more workers then include their start-up; use --short "
               f"{workers * split} or more")
     tmp = Path(tempfile.mkdtemp(prefix="bench_label_"))
     t0 = time.perf_counter()
-    short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1).path
-    long = synth.make_session(tmp / "long", "right", "index", "tap", args.long, rgb=True, seed=2).path
+    noise = synth.MaskNoise() if args.noise else None
+    short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1, noise=noise).path
+    long = synth.make_session(tmp / "long", "right", "index", "tap", args.long, rgb=True, seed=2, noise=noise).path
     print(f"jax {jax.__version__} on {jax.devices()[0]}; sessions of {args.short} and {args.long} frames "
-          f"(views + masks) made in {time.perf_counter() - t0:.0f} s")
+          f"(views + {'noisy ' if noise else ''}masks) made in {time.perf_counter() - t0:.0f} s")
 
     rows = [(f"this checkout, --jobs {j or 'default'}", None, j) for j in jobs]
     if args.baseline:  # the baseline with the same --jobs values, first

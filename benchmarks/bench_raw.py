@@ -170,6 +170,14 @@ masks and seed): photoreal 7 → 28 accepted (39 % of the finger frames), mask I
 0.73–0.86, median 2.61 → 1.60 mm, but **3 labels > 5 mm** (5.1–8.2 mm: a rear tip 9–17 px
 off that both views agree on); seed 0 **0 → 9 labels > 5 mm** (7 in the desk right thumb),
 477 → 453 accepted. So the default stays at 600 steps.
+With the ``scaled-gn`` solver (2026-12-24; the same segmenters relabelling the same
+sessions, old → new code): seed 0 learned (this run reproduced 477 accepted, 0 > 5 mm)
+477 → 478 accepted but **1 label > 5 mm** (5.27 mm, a desk right index's last frame after
+two failed ones: the same fit as before, 5.15 mm, which had been left unconfirmed only
+because its confirmers' fits were noisier); with a fit also unconfirmed where its nearest
+fitted neighbours before and after both failed, 474 accepted, **0 > 5 mm**, median 0.65 →
+0.59 mm, p95 1.96 → 1.90; seed 0 built-in 446 → 444, 0 > 5 mm, median 0.63 → 0.61, p95
+1.41 → 1.36; photoreal learned 7 → 7, 0 > 5 mm, median 2.61 → 2.71 mm.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
