@@ -314,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "what it does) and exit")
     s.add_argument("--settings-from", metavar="DATASET",
                    help="start from the label settings stored in DATASET (rerun a dataset's labelling)")
-    s.add_argument("--solver", choices=("scaled-gn", "lm", "gn", "bfgs", "gd"), help="pose solver (default: scaled-gn)")
+    s.add_argument("--solver", choices=("lm", "scaled-gn", "gn", "bfgs", "gd"), help="pose solver (default: lm)")
     s.add_argument("--chunk", type=int, help="frames per chunk: one part file each, the unit that --resume keeps "
                                              "(default: LabelSettings.chunk)")
     s.add_argument("--jobs", type=int, help="worker processes (default: one per core; 1: this process), or "

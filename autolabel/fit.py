@@ -4,11 +4,11 @@ Each frame's unknown is a tangent ``δ = (δω, δt)`` around a start pose, appl
 :meth:`autolabel.rasterizer.Pose.retract` about the mesh's tip vertex, so rotation and
 translation stay decoupled and the 6 unknowns are well scaled (rad, mm). The loss (5) is
 a sum of squares (:class:`~autolabel.losses.FitProblem`), so Gauss–Newton methods solve it
-with forward-mode Jacobians (6 tangents against thousands of residuals): by default with
-step lengths from the curvature the last step met (:class:`CurvatureStep`; a silhouette
-loss is flatter than its Gauss–Newton model far from the optimum), else Levenberg–Marquardt
-or plain Gauss–Newton; BFGS and plain gradient descent (the paper's) minimise the scalar
-instead, for comparison.
+with forward-mode Jacobians (6 tangents against thousands of residuals): Levenberg–Marquardt
+(default), Gauss–Newton with step lengths from the curvature the last step met
+(:class:`CurvatureStep`; a silhouette loss is flatter than its Gauss–Newton model far from
+the optimum), or plain Gauss–Newton; BFGS and plain gradient descent (the paper's)
+minimise the scalar instead, for comparison.
 
 A solve runs in two stages (:class:`StageSettings`): first with the tip term (β), which
 pulls the mesh into the basin quickly; then with ``beta_final``, which removes most of the
@@ -50,7 +50,7 @@ __all__ = [
     "TrackingSettings", "best_start", "fit_sequence", "result_name", "solve_frame", "stack",
 ]
 
-SOLVERS = ("scaled-gn", "lm", "gn", "bfgs", "gd")
+SOLVERS = ("lm", "scaled-gn", "gn", "bfgs", "gd")
 
 #: Solver outcomes by code (:attr:`FitOutput.result`); ``-1`` is "not fitted", and a code
 #: past the end an outcome that this list does not name.
@@ -68,9 +68,14 @@ class SolverSettings:
 
     Attributes
     ----------
-    method : ``"scaled-gn"`` (Gauss–Newton steps lengthened or shortened by the curvature
-        that the last step met, :class:`CurvatureStep`), ``"lm"`` (Levenberg–Marquardt),
+    method : ``"lm"`` (Levenberg–Marquardt), ``"scaled-gn"`` (Gauss–Newton steps lengthened
+        or shortened by the curvature that the last step met, :class:`CurvatureStep`),
         ``"gn"`` (Gauss–Newton), ``"bfgs"`` or ``"gd"`` (gradient descent, as in the paper).
+        ``"scaled-gn"`` took 0.84× (clean masks) and 0.79× (noisy) the steps of ``"lm"`` on
+        ``bench_fit.py``'s sessions and fitted a noisy 192-frame session 1.15–1.26× as fast
+        (``autolabel label``'s fit stage, 12.3 → 9.7 steps a frame); but one of its rows,
+        noisy right index, lost 0.11 mm of median tip error (2.24 → 2.35 mm; the others
+        within 0.03 mm), more than the 0.05 mm a default may lose, so it is not the default.
     max_steps : step limit of each stage; a stage that reaches it keeps its best iterate
         (``max_steps_reached``, usable). Levenberg–Marquardt (the default until 2026-12-24)
         refuses hardly any step here: traced on a noisy 16-frame session, every step was
@@ -78,8 +83,8 @@ class SolverSettings:
         step, because along the Gauss–Newton step the loss kept falling to 3× its length
         (the Jacobian matched central differences to 0.1 %). Stopping after refused steps
         therefore never fired; doubling the step while the loss fell faster than modelled
-        (up to 2×, 4×, 8×) took 0.87–1.71× the steps; :class:`CurvatureStep` took 0.84×
-        (clean masks) and 0.79× (noisy) on ``bench_fit.py``'s sessions.
+        (up to 2×, 4×, 8×) took 0.87–1.71× the steps; :class:`CurvatureStep` fewer
+        (``method``).
     rtol, atol : optimistix's Cauchy tolerances on the step (rad, mm) and on the change of
         the residuals. 3e-2 stops a stage once a step moves the pose by less than ~2° and
         0.03 mm: on synthetic sessions that gave the tip errors of 1e-3 in half the steps.
@@ -98,7 +103,7 @@ class SolverSettings:
     max_step_scale : ``"scaled-gn"``: the longest step, as a multiple of the Gauss–Newton step.
     """
 
-    method: str = "scaled-gn"
+    method: str = "lm"
     max_steps: int = 15
     rtol: float = 3e-2
     atol: float = 3e-2

@@ -217,9 +217,10 @@ class QualitySettings:
         with the built-in segmenter, no row changed). Nor is a fit confirmed whose nearest
         fitted neighbours, before and after, both failed (:func:`beside_a_pass`), however
         many pass further away: with the ``scaled-gn`` solver, a label 5.3 mm off at a
-        session's last frame, after two failures, had 3 passing neighbours 3–5 frames back;
-        the rule rejected it and 3 good labels of 478 (learned, 16 sessions) and 1 of 445
-        (built-in), and no photoreal one.
+        session's last frame, after two failures, had 3 passing neighbours 3–5 frames back
+        (the default solver had left it unconfirmed only because those were noisier); the
+        rule rejects it. With the default solver it cost 3 good labels of 477 (learned, 16
+        sessions), 1 of 446 (built-in) and none on 4 photoreal sessions.
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not

@@ -12,21 +12,21 @@ from the mask and tip stages.
 Per session and variant: tip-vertex error (median, p95, max, mm), full rotation error
 (geodesic, degrees), steps per frame, frames whose solve did not succeed, and frames/s of
 the fit alone after compilation (one chunk is fitted first to compile; the whole session is
-then timed). Variants, all against the default settings (``base``: Gauss–Newton with
-:class:`~autolabel.fit.CurvatureStep` step lengths (``scaled-gn``), two stages with
-``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper weight map,
-matched target, runs of 16 frames):
+then timed). Variants, all against the default settings (``base``: Levenberg–Marquardt,
+two stages with ``beta_final=0.3`` (warm frames: the second only), tolerances 3e-2, paper
+weight map, matched target, runs of 16 frames):
 
-* solvers: ``lm`` (Levenberg–Marquardt, the default until 2026-12-24), ``gn`` (plain
-  Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent). Against ``lm`` (two runs,
-  2026-12-24, 30 frames, 4 combos): ``gn`` took the same steps to 0.1 a frame, every tip
-  median within 0.01 mm; ``scaled-gn`` took 6.7 against 7.9 steps a frame (clean masks)
-  and 10.3 against 13.0 (noisy), the pooled tip median 0.306 → 0.327 mm (clean) and
-  2.051 → 2.058 mm (noisy), every row within 0.03 mm, rotation medians 3.99 → 4.04° and
-  16.53 → 16.68°, no failure. Its fits/s in those runs: 1.30× and 1.20× in one, 1.01× and
-  1.20× in the other (this machine's speed swung 2× between rows that day: see
-  ``bench_label.py`` for the end-to-end figure). Stretching the step up to 4× or 8×
-  (``max_step_scale``) gave no fewer steps (7.1–7.2 and 10.4–10.6);
+* solvers: ``scaled-gn`` (Gauss–Newton, :class:`~autolabel.fit.CurvatureStep` step
+  lengths), ``gn`` (plain Gauss–Newton), ``bfgs``, ``gd`` (the paper's gradient descent).
+  Against the base (two runs, 2026-12-24, 30 frames, 4 combos): ``gn`` took the same steps
+  to 0.1 a frame, every tip median within 0.01 mm; ``scaled-gn`` took 6.7 against 7.9 steps
+  a frame (clean masks) and 10.3 against 13.0 (noisy), the pooled tip median 0.306 → 0.327
+  mm (clean) and 2.051 → 2.058 mm (noisy), rotation medians 3.99 → 4.04° and 16.53 →
+  16.68°, no failure; every row's tip median within 0.03 mm but noisy right index's, 2.241
+  → 2.347 mm, more than a default may lose (0.05 mm), so it is not the default. Its fits/s:
+  1.30× and 1.20× in one run, 1.01× and 1.20× in the other (this machine's speed swung 2×
+  between rows that day). Stretching its step up to 4× or 8× (``max_step_scale``) gave no
+  fewer steps (7.1–7.2 and 10.4–10.6);
 * ``cold``: ``restart_every=1``, every frame from its geometric initialisation;
 * ``rescore=all``: ``rescore_margin=0``, every frame's start hypotheses scored (by default
   a frame that follows a usable fit scores them only where its warm start is in doubt,
@@ -106,7 +106,7 @@ COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "t
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "rescore=all", "one-stage", "w=tip", "binary", "no-care",
             "no-prior", "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
             "faces=24", "mesh=200", "mesh=160", "mesh=160/faces=32", "mesh=120/faces=24", "tiles=all", "norm=rms",
-            "tol=0.06", "steps=8", "lm", "truth-tips")
+            "tol=0.06", "steps=8", "scaled-gn", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str, int]:
@@ -121,7 +121,7 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str, int
         "smoothed": (base, "detected"),
         "gn": (r(base, solver=r(base.solver, method="gn")), "detected"),
         "bfgs": (r(base, solver=r(base.solver, method="bfgs")), "detected"),
-        "lm": (r(base, solver=r(base.solver, method="lm")), "detected"),
+        "scaled-gn": (r(base, solver=r(base.solver, method="scaled-gn")), "detected"),
         "gd": (r(base, solver=r(base.solver, method="gd")), "detected"),
         "cold": (r(base, tracking=r(base.tracking, restart_every=1)), "detected"),
         "rescore=all": (r(base, tracking=r(base.tracking, rescore_margin=0.0)), "detected"),

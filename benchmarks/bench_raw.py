@@ -177,7 +177,9 @@ two failed ones: the same fit as before, 5.15 mm, which had been left unconfirme
 because its confirmers' fits were noisier); with a fit also unconfirmed where its nearest
 fitted neighbours before and after both failed, 474 accepted, **0 > 5 mm**, median 0.65 →
 0.59 mm, p95 1.96 → 1.90; seed 0 built-in 446 → 444, 0 > 5 mm, median 0.63 → 0.61, p95
-1.41 → 1.36; photoreal learned 7 → 7, 0 > 5 mm, median 2.61 → 2.71 mm.
+1.41 → 1.36; photoreal learned 7 → 7, 0 > 5 mm, median 2.61 → 2.71 mm. With that rule and
+the default solver: seed 0 learned 477 → 474 (2.80, 1.58 and 1.52 mm lost), built-in
+446 → 445 (0.82 mm lost), photoreal no row changed; 0 labels > 5 mm on each.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """

@@ -26,7 +26,7 @@ def test_printed_defaults_read_back_as_the_defaults():
     assert parse_config(text) == (LabelSettings(), RunSettings())
     data = tomllib.loads(text)
     assert set(data) == {"label", "run"}
-    assert data["label"]["fit"]["solver"]["method"] == "scaled-gn" and data["run"]["lanes"] == 1
+    assert data["label"]["fit"]["solver"]["method"] == "lm" and data["run"]["lanes"] == 1
     # Every setting is there, each with a comment on what it does.
     assert "beta_vertex: none" in text  # None cannot be written in TOML
     assert "# frames per dataset chunk" in text
@@ -43,7 +43,7 @@ def test_a_partial_file_changes_only_its_keys(tmp_path):
     path.write_text('[label]\nchunk = 16\n[label.fit.solver]\nmax_steps = 7\n[run]\njobs = 2\n')
     label, run = load_config(path)
     assert label.chunk == 16 and label.fit.solver.max_steps == 7
-    assert label.fit.solver.method == "scaled-gn" and label.context == LabelSettings().context
+    assert label.fit.solver.method == "lm" and label.context == LabelSettings().context
     assert run == RunSettings(jobs=2)
     # Over other settings, what the file leaves out keeps their values.
     label, _ = load_config(path, CHANGED)

@@ -228,8 +228,7 @@ def test_curvature_steps_cross_a_soft_edge_in_fewer_steps_than_gauss_newton(star
     def fn(y, _):
         return jax.nn.sigmoid(y[0] - x) - target
 
-    settings = fit.SolverSettings(rtol=1e-3, atol=1e-3)
-    assert settings.method == "scaled-gn"
+    settings = fit.SolverSettings(method="scaled-gn", rtol=1e-3, atol=1e-3)
     ours = optx.least_squares(fn, fit._solver(settings), jnp.array([start]), None, max_steps=100, throw=False)
     gauss_newton = optx.least_squares(fn, optx.GaussNewton(1e-3, 1e-3), jnp.array([start]), None, max_steps=100,
                                       throw=False)

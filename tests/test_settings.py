@@ -33,7 +33,7 @@ def test_changed_settings_round_trip():
 
 def test_partial_dicts_take_defaults():
     s = LabelSettings.from_dict({"chunk": 8, "fit": {"solver": {"max_steps": 4}}})
-    assert s.chunk == 8 and s.fit.solver.max_steps == 4 and s.fit.solver.method == "scaled-gn"
+    assert s.chunk == 8 and s.fit.solver.max_steps == 4 and s.fit.solver.method == "lm"
     assert s.quality == LabelSettings().quality
 
 
