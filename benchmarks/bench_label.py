@@ -50,6 +50,17 @@ for both θ passes, against a63314d (``--short 64 --long 256 --repeat 2``, defau
 5.28 frames/s (0.96×; rounds 5.39–5.64 and 4.81–5.76: no change shown end to end); in this
 process fit 170 ms a frame (65 %), tips 53 (77–80 before, the same day), masks 13,
 targets 11, measure 9, write 4.
+On 2026-12-24 (a fast day: a pure-Python loop 1.2–1.5 s), against c78ed7b with
+``--repeat 2``, while the ``scaled-gn`` solver was briefly the default: 23.14 → 24.79
+frames/s (1.07×) with the defaults and 15.24 → 15.28 with ``--jobs 1`` on clean masks;
+with ``--noise`` 17.81 → 17.58 and 11.64 → 11.18, then 16.98 → 16.45 and 14.04 → 13.80
+(rounds scattered by up to ±12 %: no change shown, while the fit stage in this process went
+68–74 → 58–59 ms a frame on the same noisy session, both without a disk cache). The
+rows of one checkout share a cache, so ``--jobs 1`` loaded the one-core executables of
+the default's workers until the cache kept a folder per core count
+(:mod:`autolabel.cache`): timed directly, ``autolabel label --jobs 1`` on a 192-frame
+noisy session after a default run took 27.7–28.3 s with c78ed7b, 21.8 s with this code
+(its first run, 28.1 s, compiled its own).
 """
 
 from __future__ import annotations
