@@ -25,7 +25,7 @@ import os
 import re
 from pathlib import Path
 
-__all__ = ["default_cache_dir", "enable_compilation_cache", "usable_cores"]
+__all__ = ["cache_root", "default_cache_dir", "enable_compilation_cache", "usable_cores"]
 
 #: Values of ``AUTOLABEL_CACHE`` that turn the cache off.
 OFF = ("off", "none", "0")
