@@ -25,7 +25,7 @@ import os
 import re
 from pathlib import Path
 
-__all__ = ["cache_root", "default_cache_dir", "enable_compilation_cache", "usable_cores"]
+__all__ = ["default_cache_dir", "enable_compilation_cache", "folder_for_cores", "usable_cores"]
 
 #: Values of ``AUTOLABEL_CACHE`` that turn the cache off.
 OFF = ("off", "none", "0")
@@ -47,10 +47,18 @@ def usable_cores() -> int:
     return os.cpu_count() or 1
 
 
-def cache_root(folder: str | os.PathLike) -> Path | None:
-    """Return the cache that ``folder`` is one core count's part of (``<cache>/<N>-cores``), or None if it is not."""
+def _per_cores(cache: str | os.PathLike, cores: int) -> Path:
+    return Path(cache) / f"{cores}-cores"
+
+
+def folder_for_cores(folder: str | os.PathLike, cores: int) -> Path:
+    """Return the folder that a process with ``cores`` cores uses where another one uses ``folder``.
+
+    One core count's part of autolabel's cache (``<cache>/<N>-cores``) becomes that of
+    ``cores``; any other folder (one configured for JAX by the caller) is used as it is.
+    """
     folder = Path(folder)
-    return folder.parent if _PER_CORES.match(folder.name) else None
+    return _per_cores(folder.parent, cores) if _PER_CORES.match(folder.name) else folder
 
 
 def enable_compilation_cache(directory: str | os.PathLike | None = None, cores: int | None = None) -> Path | None:
@@ -78,7 +86,7 @@ def enable_compilation_cache(directory: str | os.PathLike | None = None, cores: 
         directory = default_cache_dir()
         if directory is None:
             return None
-    folder = Path(directory) / f"{cores or usable_cores()}-cores"
+    folder = _per_cores(directory, cores or usable_cores())
     if configured != str(folder):
         jax.config.update("jax_compilation_cache_dir", str(folder))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

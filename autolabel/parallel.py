@@ -48,7 +48,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from .cache import cache_root, usable_cores
+from .cache import folder_for_cores, usable_cores
 from .errors import AutolabelError
 
 __all__ = ["ChunkStream", "WorkerError", "WorkerSetup", "label_chunks", "plan_workers"]
@@ -108,14 +108,12 @@ def set_up_worker(setup: WorkerSetup) -> None:
 
     if setup.device == "cpu":
         jax.config.update("jax_platforms", "cpu")
-    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if setup.cache_dir:
         # autolabel's cache keeps a folder per core count (XLA compiles for its thread pool's size).
-        root = cache_root(setup.cache_dir)
         cores = usable_cores() if setup.threads is None else min(setup.threads, usable_cores())
-        jax.config.update("jax_compilation_cache_dir",
-                          setup.cache_dir if root is None else str(root / f"{cores}-cores"))
+        jax.config.update("jax_compilation_cache_dir", str(folder_for_cores(setup.cache_dir, cores)))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", setup.cache_min_s)
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if setup.threads is not None and allowed is not None and len(allowed) > setup.threads:
         # XLA sizes its CPU thread pool by the cores allowed when its client starts.
         os.sched_setaffinity(0, sorted(allowed)[: setup.threads])
