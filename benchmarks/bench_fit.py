@@ -67,6 +67,19 @@ weight map, matched target, runs of 16 frames):
   stage (default 15). Both trade accuracy for steps: on one run (30 frames, 4 combos)
   1.25–1.34× and 1.13–1.28× the fit rate, tip medians within 0.05 mm of the base on every
   row but clean left-thumb p95 0.39 → 0.62 and 0.61 mm; not taken;
+* ``sigma=1.5``, ``sigma=2``: a blurrier silhouette and matched target (σ in px², default
+  1): the loss's basin widens with the edge, so each step goes further. Two runs
+  (2026-12-24, 30 frames, 4 combos; pooled clean / noisy): σ = 2 took 0.91 / 0.80× the
+  steps, 1.26–1.40 / 1.28–1.31× the fit rate, tip medians 0.306 → 0.321 and 2.051 → 1.985
+  mm, p95 1.21 → 1.12 and 3.96 → 3.71 mm; but two rows lost more than 0.05 mm (clean right
+  index 0.216 → 0.288, noisy right thumb 2.043 → 2.102). σ = 1.5: 0.93 / 0.90× the steps,
+  1.09 / 1.12× the rate, every row within 0.035 mm, tip medians 0.319 and 2.010 mm. Through
+  ``autolabel label`` with σ = 1.5 (raw sessions of ``bench_raw.py``, seed 0, and 96
+  frames of two sessions with noisy given masks) the accepted labels' median went 0.65 →
+  0.66 mm (learned), 0.62 → 0.65 (built-in) and 1.20 → 1.33 mm (given masks), with 474 →
+  469 and 445 → 443 accepted. The rasterizer stays exact enough at σ = 2 (its fast path
+  against the dense reference: max |ΔA| 3.7e-4, ‖ΔJ‖/‖J‖ 2.3e-4, ``bench_rasterizer.py
+  --sigma 2``). Not taken;
 * ``warm-both``: warm-started frames run both stages too (by default they skip the first,
   tip-guided one);
 * ``smoothed``: the base fits smoothed in time (:mod:`autolabel.smooth`) over the frames
@@ -106,7 +119,7 @@ COMBOS = (("right", "index"), ("left", "index"), ("right", "thumb"), ("left", "t
 VARIANTS = ("base", "smoothed", "gn", "bfgs", "gd", "cold", "rescore=all", "one-stage", "w=tip", "binary", "no-care",
             "no-prior", "warm-both", "velocity", "window=48", "window=32", "faces=48", "faces=32",
             "faces=24", "mesh=200", "mesh=160", "mesh=160/faces=32", "mesh=120/faces=24", "tiles=all", "norm=rms",
-            "tol=0.06", "steps=8", "scaled-gn", "truth-tips")
+            "tol=0.06", "steps=8", "sigma=1.5", "sigma=2", "scaled-gn", "truth-tips")
 
 
 def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str, int]:
@@ -142,6 +155,8 @@ def variant(name: str, base: fit.FitSettings) -> tuple[fit.FitSettings, str, int
         "norm=rms": (r(base, solver=r(base.solver, residual_norm="rms")), "detected"),
         "tol=0.06": (r(base, solver=r(base.solver, rtol=0.06, atol=0.06)), "detected"),
         "steps=8": (r(base, solver=r(base.solver, max_steps=8)), "detected"),
+        "sigma=1.5": (r(base, silhouette=r(base.silhouette, sigma=1.5)), "detected"),
+        "sigma=2": (r(base, silhouette=r(base.silhouette, sigma=2.0)), "detected"),
     }
     return (*table[name], DEFAULT_FACES)
 

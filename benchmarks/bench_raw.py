@@ -181,6 +181,31 @@ fitted neighbours before and after both failed, 474 accepted, **0 > 5 mm**, medi
 the default solver: seed 0 learned 477 → 474 (2.80, 1.58 and 1.52 mm lost), built-in
 446 → 445 (0.82 mm lost), photoreal no row changed; 0 labels > 5 mm on each.
 
+Tried and not taken (2026-12-24): the session's background as three more input channels of
+the U-Net (the per-pixel median of 48 frames spread over the session, the same for training
+samples and labelling; colour jitter and warp shared with the frame; a tenth of the samples
+with the frame itself as background, as for a finger that dwells). The aim was the photoreal
+top view, where the finger crosses a wood table of its own colour and the network misses
+3,000–5,500 px of it. Photoreal (100 masks, 600 steps): hold-out IoU 0.82, the test
+sessions' mask IoU rear / top 0.784 / 0.582 → 0.790 / 0.611, 7 → 6 accepted and **0 → 6
+labels > 5 mm** (right thumb, 6.7–10.0 mm: its rear mask runs on past the tip onto the
+screen, and the fit follows it 6 mm too low). Seed 0 (50 masks): hold-out IoU 0.907 → 0.901,
+mask IoU 0.904 / 0.864 → 0.860 / 0.854 (flat thumbs' top views 0.76–0.80 → 0.91–0.94, but
+cluttered 0.58–0.78 → 0.32–0.71, desk 0.81–0.97 → 0.72–0.94). The median is a poor
+background here: the rest of the hand stays in view and is in it, the screen's content
+changes, and in 24-frame sessions the finger covers much of its path for half the frames.
+
+A seed no check was chosen on (2026-12-24, ``--seed 12 --segmenters built-in,learned``, the
+default code): built-in 420 accepted, 0 labels > 5 mm, 0 no-finger frames; learned (50
+masks, hold-out IoU 0.930) 435 accepted, median 0.28–3.39 mm, **2 labels > 5 mm**
+(cluttered left index 7.07 mm, cluttered left thumb 5.19 mm), 0 no-finger frames. Both are
+the last label of a passing run before failing frames, where the masks end a little shorter
+each frame and the fit follows them in both views (the thumb's labels 1.6, 2.5, 4.3 and 5.2
+mm; IoU 0.84–0.88, 2D tips 1–9 px from the fit's). Tried on them and not taken: requiring of
+such edge labels (48 of the 435, 52 of seed 0's 474) that neither view's mask stop short
+(``finger_past_tip`` ≤ 0.4 or 0.5): it caught the 5.19 mm label only, and took 2–4 good
+labels of seed 0 (0.4–1.7 mm).
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
