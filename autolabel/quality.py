@@ -26,8 +26,9 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "beside_a_pass", "judge_track", "measure_fits",
-           "neighbour_jumps", "neighbour_verdicts", "quality_reasons", "touch_reasons"]
+__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "beside_a_failure", "beside_a_pass", "judge_track",
+           "measure_fits", "nearest_fitted", "neighbour_jumps", "neighbour_verdicts", "quality_reasons",
+           "touch_reasons"]
 
 
 def _unknown_per_view() -> np.ndarray:
@@ -221,6 +222,18 @@ class QualitySettings:
         (the default solver had left it unconfirmed only because those were noisier); the
         rule rejects it. With the default solver it cost 3 good labels of 477 (learned, 16
         sessions), 1 of 446 (built-in) and none on 4 photoreal sessions.
+    confirm_run_ends, confirm_run_ends_segmented : a fit whose nearest fitted neighbour
+        before or after it (within ``trend_half_window``) failed its own checks is
+        unconfirmed too, at whichever end of a run of passing fits it stands; for given masks
+        and for masks autolabel made. Where a segmenter's masks degrade over a few frames,
+        the fit follows them in both views until its checks fail, and the last fits before
+        that pass, off by more. On 16 raw sessions of a seed that no check was chosen on
+        (``bench_raw.py --seed 12``, a network trained on 50 masks) both accepted labels more
+        than 5 mm off (5.2 and 7.1 mm) were such fits; the rule took them, and 30 good
+        labels of 435 (7 %). Elsewhere it cost 34 of 474 and 18 of 436 labels (seeds 0 and
+        11, learned), 23 of 445 and 18 of 420 (built-in) and 1 of 7 (photoreal), none of them
+        more than 5 mm off, the accepted labels' p95 falling or within 0.06 mm. It is applied
+        once, to the fits' own verdicts: repeated, it would wear every run away from its ends.
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not
@@ -245,6 +258,8 @@ class QualitySettings:
     max_ray_gap_mm: float = 3.0
     max_ray_gap_mm_segmented: float = 2.0
     min_confirming: int = 3
+    confirm_run_ends: bool = False
+    confirm_run_ends_segmented: bool = True
     max_touch_error_mm: float | None = None
     max_touch_height_mm: float | None = None
 
@@ -260,7 +275,8 @@ class QualitySettings:
             max_ray_gap_mm=min(self.max_ray_gap_mm, self.max_ray_gap_mm_segmented),
             max_tip_not_skin=stricter(min, self.max_tip_not_skin, self.max_tip_not_skin_segmented),
             min_tip_width=stricter(max, self.min_tip_width, self.min_tip_width_segmented),
-            max_finger_past_tip=stricter(min, self.max_finger_past_tip, self.max_finger_past_tip_segmented))
+            max_finger_past_tip=stricter(min, self.max_finger_past_tip, self.max_finger_past_tip_segmented),
+            confirm_run_ends=self.confirm_run_ends or self.confirm_run_ends_segmented)
 
 
 @functools.partial(jax.jit, static_argnames=("silhouette",))
@@ -325,24 +341,39 @@ def neighbour_verdicts(fitted: np.ndarray, passed: np.ndarray, half_window: int)
     return around(passed), around(failed)
 
 
+def nearest_fitted(fitted: np.ndarray, half_window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the nearest fitted frame before it and the one after it, within ``half_window``.
+
+    ``fitted`` is ``(N,)`` bool over consecutive frames. Returns ``(before, after)``, ``(N,)``
+    int indices, -1 where there is none.
+    """
+    fitted = np.asarray(fitted, bool)
+    n = len(fitted)
+    i = np.arange(n)
+    if not n:
+        return i, i
+    before = np.concatenate([[-1], np.maximum.accumulate(np.where(fitted, i, -1))[:-1]])
+    after = np.concatenate([np.minimum.accumulate(np.where(fitted, i, n)[::-1])[::-1][1:], [n]])
+    before = np.where((before >= 0) & (i - before <= half_window), before, -1)
+    after = np.where((after < n) & (after - i <= half_window), after, -1)
+    return before, after
+
+
 def beside_a_pass(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
     """Per frame, whether the nearest fitted frame before it or the one after it passed.
 
-    Only fitted frames within ``half_window`` count; a frame with none there is False.
-    ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames; returns ``(N,)`` bool.
+    Only fitted frames within ``half_window`` count (:func:`nearest_fitted`); a frame with
+    none there is False. ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames;
+    returns ``(N,)`` bool.
     """
+    passed = np.asarray(passed, bool)
+    return np.any([(j >= 0) & passed[np.maximum(j, 0)] for j in nearest_fitted(fitted, half_window)], axis=0)
+
+
+def beside_a_failure(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
+    """Per frame, whether the nearest fitted frame before it or the one after it failed (:func:`beside_a_pass`)."""
     fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
-    n = len(fitted)
-    i = np.arange(n)
-    marks = np.where(fitted, i, -1)
-    before = np.concatenate([[-1], np.maximum.accumulate(marks)[:-1]]) if n else marks
-    marks = np.where(fitted, i, n)
-    after = np.concatenate([np.minimum.accumulate(marks[::-1])[::-1][1:], [n]]) if n else marks
-    ok = np.zeros(n, bool)
-    for nearest, there in ((before, before >= 0), (after, after < n)):
-        near = there & (np.abs(nearest - i) <= half_window)
-        ok |= near & passed[np.clip(nearest, 0, max(n - 1, 0))]
-    return ok
+    return np.any([(j >= 0) & ~passed[np.maximum(j, 0)] for j in nearest_fitted(fitted, half_window)], axis=0)
 
 
 def quality_reasons(
@@ -487,6 +518,12 @@ def judge_track(
     # that failed next door is likely wrong here too, only less visibly. A fit left
     # unconfirmed confirms no other, so this repeats until none is left.
     k, m = quality.trend_half_window, quality.min_confirming
+    if quality.confirm_run_ends:
+        # Against the fits' own verdicts, once: repeated, it would wear every run away from its ends.
+        ends = np.flatnonzero(use & beside_a_failure(fitted, use, k))
+        for i in ends:
+            reasons[i].append("unconfirmed: the nearest fitted frame before or after it failed its checks")
+        use[ends] = False
     while m > 0:
         passed_around, failed_around = neighbour_verdicts(fitted, use, k)
         fitted_around = passed_around + failed_around

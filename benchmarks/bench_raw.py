@@ -204,7 +204,13 @@ each frame and the fit follows them in both views (the thumb's labels 1.6, 2.5, 
 mm; IoU 0.84–0.88, 2D tips 1–9 px from the fit's). Tried on them and not taken: requiring of
 such edge labels (48 of the 435, 52 of seed 0's 474) that neither view's mask stop short
 (``finger_past_tip`` ≤ 0.4 or 0.5): it caught the 5.19 mm label only, and took 2–4 good
-labels of seed 0 (0.4–1.7 mm).
+labels of seed 0 (0.4–1.7 mm). Taken: such a fit is unconfirmed whenever the nearest fitted
+frame before or after it failed its own checks (``QualitySettings.confirm_run_ends_segmented``,
+once, on the fits' own verdicts). Labelled again (old → new, accepted, labels > 5 mm, median,
+p95 in mm): seed 12 learned 435 → 403, 2 → 0, 0.71 → 0.68, 2.37 → 2.01; built-in 420 → 402,
+0, 0.59, 1.62 → 1.68; seed 11 learned 436 → 418, 0, 0.76 → 0.75, 2.19 → 2.15; seed 0 learned
+474 → 440, 0, 0.65 → 0.61, 1.95 → 1.90; built-in 445 → 422, 0, 0.62 → 0.61, 1.41 → 1.27;
+photoreal 7 → 6, 0, 2.61 → 3.19; given noisy masks (the rule is off for them) unchanged.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """

@@ -8,8 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from autolabel.quality import FrontEvidence, QualitySettings, beside_a_pass, judge_track, quality_reasons
+from autolabel.quality import (
+    FrontEvidence,
+    QualitySettings,
+    beside_a_failure,
+    beside_a_pass,
+    judge_track,
+    nearest_fitted,
+    quality_reasons,
+)
 from autolabel.smooth import SmoothSettings
+
+RUN_END = "unconfirmed: the nearest fitted frame before or after it failed its checks"
 
 
 def _judge(tips, q=None, sigma_factor=1.0, fitted=None):
@@ -226,6 +236,39 @@ def test_beside_a_pass_looks_at_the_nearest_fitted_frame_on_each_side():
     assert beside_a_pass(np.zeros(0, bool), np.zeros(0, bool), 5).shape == (0,)
 
 
+def test_the_ends_of_a_run_beside_failures_are_unconfirmed():
+    # 40 frames: fits fail at 20-24 (ray gap), none at 31-33 (out of view). With the rule on,
+    # 19 and 25 (the runs' ends next to the failures) go, and only they: it looks at the
+    # fits' own verdicts once, so 18 and 26 stay. 30 and 34 border frames without a fit: they stay.
+    t = np.arange(40, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    fitted = np.ones(40, bool)
+    fitted[31:34] = False
+    gaps = np.full(40, 1.0)
+    gaps[20:25] = 14.0
+    args = (track, fitted, [""] * 40, np.full((40, 2), 0.9), np.full((40, 2), 1.0))
+    on = judge_track(*args, QualitySettings(confirm_run_ends=True), evidence=_gaps(gaps))
+    assert np.flatnonzero(fitted & ~on.accepted).tolist() == [19, *range(20, 25), 25]
+    assert on.reasons[19] == on.reasons[25] == [RUN_END]
+    off = judge_track(*args, QualitySettings(), evidence=_gaps(gaps))
+    assert np.flatnonzero(fitted & ~off.accepted).tolist() == list(range(20, 25))
+    # For masks autolabel made it is on by default; for given masks off.
+    assert QualitySettings().for_masks(segmented=True).confirm_run_ends
+    assert not QualitySettings().for_masks(segmented=False).confirm_run_ends
+    assert not QualitySettings(confirm_run_ends_segmented=False).for_masks(segmented=True).confirm_run_ends
+
+
+def test_nearest_fitted_frames_and_their_verdicts():
+    fitted = np.array([1, 1, 0, 1, 1, 0, 0, 0, 1], bool)
+    passed = np.array([1, 0, 0, 1, 1, 0, 0, 0, 1], bool)
+    before, after = nearest_fitted(fitted, 3)
+    assert before.tolist() == [-1, 0, 1, 1, 3, 4, 4, 4, -1]   # 8: its nearest before (4) is 4 frames back
+    assert after.tolist() == [1, 3, 3, 4, -1, 8, 8, 8, -1]
+    assert beside_a_failure(fitted, passed, 3).astype(int).tolist() == [1, 0, 1, 1, 0, 0, 0, 0, 0]
+    assert beside_a_pass(fitted, passed, 3).astype(int).tolist() == [0, 1, 1, 1, 1, 1, 1, 1, 0]
+    assert all(x.shape == (0,) for x in nearest_fitted(np.zeros(0, bool), 3))
+
+
 def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
     # A fit that covers 0.5 of its mask: rough given masks do that with good labels, masks
     # that follow the image's edges (autolabel's segmenters) only when it followed something else.
@@ -243,7 +286,9 @@ def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
     made = judge_track(track, np.ones(30, bool), [""] * 30, ious, np.full((30, 2), 1.0), strict)
     assert given.accepted.all()
     assert not made.accepted[9] and made.reasons[9] == [f"IoU rear 0.50 < {q.min_iou_segmented}"]
-    assert made.accepted[np.arange(30) != 9].all()
+    # Its neighbours, at the ends of the runs of passing fits beside it, go too (confirm_run_ends).
+    assert made.reasons[8] == made.reasons[10] == [RUN_END]
+    assert np.flatnonzero(~made.accepted).tolist() == [8, 9, 10]
 
 
 def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
@@ -262,4 +307,4 @@ def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
     assert judge_track(*args, q, evidence=_gaps(gaps)).accepted.all()
     made = judge_track(*args, strict, evidence=_gaps(gaps))
     assert made.reasons[9] == [f"the views' tips do not meet (rays 2.5 mm apart > {q.max_ray_gap_mm_segmented})"]
-    assert made.accepted.sum() == 29
+    assert made.accepted.sum() == 27 and not made.accepted[8:11].any()
