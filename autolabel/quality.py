@@ -227,13 +227,14 @@ class QualitySettings:
         unconfirmed too, at whichever end of a run of passing fits it stands; for given masks
         and for masks autolabel made. Where a segmenter's masks degrade over a few frames,
         the fit follows them in both views until its checks fail, and the last fits before
-        that pass, off by more. On 16 raw sessions of a seed that no check was chosen on
-        (``bench_raw.py --seed 12``, a network trained on 50 masks) both accepted labels more
-        than 5 mm off (5.2 and 7.1 mm) were such fits; the rule took them, and 30 good
-        labels of 435 (7 %). Elsewhere it cost 34 of 474 and 18 of 436 labels (seeds 0 and
-        11, learned), 23 of 445 and 18 of 420 (built-in) and 1 of 7 (photoreal), none of them
-        more than 5 mm off, the accepted labels' p95 falling or within 0.06 mm. It is applied
-        once, to the fits' own verdicts: repeated, it would wear every run away from its ends.
+        that pass, off by more. On 16 raw sessions of a seed that none of the checks above was
+        chosen on (``bench_raw.py --seed 12``, a network trained on 50 masks) both accepted
+        labels more than 5 mm off (5.2 and 7.1 mm) were such fits, and this rule was made for
+        them: it took them, and 30 good labels of 435 (7 %). Elsewhere it cost 34 of 474 and
+        18 of 436 labels (seeds 0 and 11, learned), 23 of 445 and 18 of 420 (built-in) and 1
+        of 7 (photoreal), none of them more than 5 mm off, the accepted labels' p95 falling or
+        within 0.06 mm. It is applied once, to the fits' own verdicts: repeated, it would wear
+        every run away from its ends.
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not
