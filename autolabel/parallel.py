@@ -304,11 +304,19 @@ class _Processes:
     def start(self, n: int) -> list[int]:
         workers = [self._spawn() for _ in range(n)]  # all start importing before the first job is sent
         for w in workers:
-            self.conns[w].send(("job", self.job))
+            self._send(w, ("job", self.job))
         return workers
 
+    def _send(self, worker: int, message) -> None:
+        try:
+            self.conns[worker].send(message)
+        except OSError:
+            # The worker has died (a broken pipe): :meth:`wait` reports it lost, with the chunk
+            # sent, and the run replaces it or stops as it would have done.
+            pass
+
     def submit(self, worker: int, session: int, chunk: int, scale=None) -> None:
-        self.conns[worker].send(("chunk", (session, chunk, scale)))
+        self._send(worker, ("chunk", (session, chunk, scale)))
 
     def wait(self) -> list[tuple[int, _Reply | _Lost]]:
         from multiprocessing.connection import wait
@@ -344,7 +352,7 @@ class _Processes:
 
     def replace(self, worker: int) -> int:
         w = self._spawn()
-        self.conns[w].send(("job", self.job))
+        self._send(w, ("job", self.job))
         return w
 
     def close(self) -> None:

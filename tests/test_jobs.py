@@ -132,6 +132,7 @@ def test_with_no_replacements_left_a_lost_worker_stops_the_run(sessions, tmp_pat
         with label_chunks(job, pending, RunSettings(jobs=2, retries=0), {}) as stream:
             for proc in stream._pool.procs.values():
                 proc.kill()
+                proc.join()  # dead before the first chunk is sent: the send finds a broken pipe
             for _ in stream:
                 pass
 
