@@ -360,6 +360,12 @@ def nearest_fitted(fitted: np.ndarray, half_window: int) -> tuple[np.ndarray, np
     return before, after
 
 
+def _nearest_where(fitted: np.ndarray, mark: np.ndarray, half_window: int) -> np.ndarray:
+    """Per frame, whether ``mark`` holds at the nearest fitted frame before it or at the one after it."""
+    mark = np.asarray(mark, bool)
+    return np.any([(j >= 0) & mark[np.maximum(j, 0)] for j in nearest_fitted(fitted, half_window)], axis=0)
+
+
 def beside_a_pass(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
     """Per frame, whether the nearest fitted frame before it or the one after it passed.
 
@@ -367,14 +373,12 @@ def beside_a_pass(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> n
     none there is False. ``fitted`` and ``passed`` are ``(N,)`` bool over consecutive frames;
     returns ``(N,)`` bool.
     """
-    passed = np.asarray(passed, bool)
-    return np.any([(j >= 0) & passed[np.maximum(j, 0)] for j in nearest_fitted(fitted, half_window)], axis=0)
+    return _nearest_where(fitted, passed, half_window)
 
 
 def beside_a_failure(fitted: np.ndarray, passed: np.ndarray, half_window: int) -> np.ndarray:
     """Per frame, whether the nearest fitted frame before it or the one after it failed (:func:`beside_a_pass`)."""
-    fitted, passed = np.asarray(fitted, bool), np.asarray(passed, bool)
-    return np.any([(j >= 0) & ~passed[np.maximum(j, 0)] for j in nearest_fitted(fitted, half_window)], axis=0)
+    return _nearest_where(fitted, ~np.asarray(passed, bool), half_window)
 
 
 def quality_reasons(
