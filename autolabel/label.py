@@ -7,7 +7,8 @@ Per session, chunk by chunk::
         ─▶ DatasetWriter (one part file per chunk, refined masks beside it)
 
 Every frame gets a row. Frames that cannot or should not be fitted (no finger, a finger in
-one view only, a tip not found) are rows with ``accepted = False`` and a ``reason``;
+one view only, a tip not found; masks or tips that the front end's evidence already rejects,
+:attr:`LabelSettings.fit_refused`) are rows with ``accepted = False`` and a ``reason``;
 :func:`autolabel.quality.judge_track` judges the rest. A chunk is fitted with
 ``LabelSettings.context`` frames on each side, on its own, so chunk edges are judged and
 smoothed like any other frame and a resumed run writes what an uninterrupted one would.
@@ -72,6 +73,14 @@ class LabelSettings:
         smoothing half-window). Their fits serve as neighbours only.
     finger_scale : the size of each session's finger relative to the mesh, fixed or
         estimated (:mod:`autolabel.scale`).
+    fit_refused : fit the frames that the front end's evidence already rejects
+        (:func:`autolabel.quality.evidence_reasons`: masks that end in a spur or stop short,
+        tips whose rays do not meet, ...). Off, such a frame is written rejected with those
+        reasons and no fit (``result`` ``"not_fitted"``, NaN ``tip_fit``), still counting as a
+        failed neighbour in the checks. On ``bench_raw``'s sessions (seeds 0, 11, 12, 13) that
+        is 5–28 % of the finger frames and saves 12–40 % of the solver's steps, with the same
+        frames accepted but 3 of 2,867 (2.7–3.3 mm off). On, its fit is written too, for
+        replaying the checks with other thresholds.
     """
 
     fit: FitSettings = FitSettings()
@@ -82,6 +91,7 @@ class LabelSettings:
     chunk: int = 32
     context: int = 6
     finger_scale: FingerScaleSettings = FingerScaleSettings()
+    fit_refused: bool = False
 
     def __post_init__(self):
         if self.chunk < 1:
@@ -212,7 +222,7 @@ def judged_rows(
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))
             continue
-        reasons = verdict.reasons[i] if fitted[i] else ["solver: non-finite pose"]
+        reasons = verdict.reasons[i]
         off_touch = touch_reasons(touch_err[i], touch_height[i], settings.quality)
         rows.append(make_row(
             **base, rotation=R_out[i].reshape(9), translation=t_out[i], tip=verdict.tips[i], tip_fit=track.tip[i],

@@ -26,9 +26,9 @@ from .meshes import MeshArrays
 from .rasterizer import Camera, Pose, SilhouetteSettings
 from .smooth import SmoothSettings, choose_half_window, noise_gain, noise_sigma, smooth_track, trend_deviations
 
-__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "beside_a_failure", "beside_a_pass", "judge_track",
-           "measure_fits", "nearest_fitted", "neighbour_jumps", "neighbour_verdicts", "quality_reasons",
-           "touch_reasons"]
+__all__ = ["FrontEvidence", "QualitySettings", "TrackJudgement", "beside_a_failure", "beside_a_pass",
+           "evidence_reasons", "judge_track", "measure_fits", "nearest_fitted", "neighbour_jumps",
+           "neighbour_verdicts", "quality_reasons", "touch_reasons"]
 
 
 def _unknown_per_view() -> np.ndarray:
@@ -381,6 +381,36 @@ def beside_a_failure(fitted: np.ndarray, passed: np.ndarray, half_window: int) -
     return _nearest_where(fitted, ~np.asarray(passed, bool), half_window)
 
 
+def evidence_reasons(evidence: FrontEvidence, q: QualitySettings) -> list[str]:
+    """Why one frame's masks and tips should not be used, from the front end's evidence alone (empty: they pass).
+
+    These checks need no fit: a frame they reject is rejected whatever its fit, so it is not
+    fitted (:attr:`autolabel.label.LabelSettings.fit_refused`). NaN passes every check.
+    """
+    e = evidence
+    reasons = []
+    for v, value in zip(VIEWS, e.skin, strict=True):
+        if value < q.min_skin:
+            reasons.append(f"not skin under the {v} mask ({value:.2f} < {q.min_skin})")
+    if q.max_tip_not_skin is not None:
+        for v, value in zip(VIEWS, e.tip_not_skin, strict=True):
+            if value > q.max_tip_not_skin:
+                reasons.append(f"the {v} mask runs past the finger: {value:.2f} of its tip cap is not skin "
+                               f"(> {q.max_tip_not_skin})")
+    if q.min_tip_width is not None:
+        for v, value in zip(VIEWS, e.tip_width, strict=True):
+            if value < q.min_tip_width:
+                reasons.append(f"the {v} mask ends in a spur: {value:.2f} of the finger's width behind its tip "
+                               f"(< {q.min_tip_width})")
+    if q.max_finger_past_tip is not None and np.min(e.finger_past_tip) > q.max_finger_past_tip:
+        reasons.append("both masks stop short of the finger's end: " + " and ".join(
+            f"{value:.2f} ({v})" for v, value in zip(VIEWS, e.finger_past_tip, strict=True))
+            + f" of what lies past their tips looks like the finger (> {q.max_finger_past_tip})")
+    if e.ray_gap_mm > q.max_ray_gap_mm:
+        reasons.append(f"the views' tips do not meet (rays {e.ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
+    return reasons
+
+
 def quality_reasons(
     failure: str, ious, tip_errors_px, jump_mm: float, q: QualitySettings, fps: float = 30.0, *,
     evidence: FrontEvidence | None = None,
@@ -395,31 +425,11 @@ def quality_reasons(
     jump_mm : :func:`neighbour_jumps`' figure.
     q : the thresholds.
     fps : the session's frame rate (the jump limit is per frame at 30 fps).
-    evidence : the front end's, of this frame (:class:`FrontEvidence`); None: not known, passes.
+    evidence : the front end's, of this frame (:class:`FrontEvidence`, :func:`evidence_reasons`);
+        None: not known, passes.
     """
-    e = FrontEvidence() if evidence is None else evidence
-    reasons = []
-    if failure:
-        reasons.append(f"solver: {failure}")
-    for v, value in zip(VIEWS, e.skin, strict=True):
-        if value < q.min_skin:  # NaN passes
-            reasons.append(f"not skin under the {v} mask ({value:.2f} < {q.min_skin})")
-    if q.max_tip_not_skin is not None:
-        for v, value in zip(VIEWS, e.tip_not_skin, strict=True):
-            if value > q.max_tip_not_skin:  # NaN passes
-                reasons.append(f"the {v} mask runs past the finger: {value:.2f} of its tip cap is not skin "
-                               f"(> {q.max_tip_not_skin})")
-    if q.min_tip_width is not None:
-        for v, value in zip(VIEWS, e.tip_width, strict=True):
-            if value < q.min_tip_width:  # NaN passes
-                reasons.append(f"the {v} mask ends in a spur: {value:.2f} of the finger's width behind its tip "
-                               f"(< {q.min_tip_width})")
-    if q.max_finger_past_tip is not None and np.min(e.finger_past_tip) > q.max_finger_past_tip:  # NaN passes
-        reasons.append("both masks stop short of the finger's end: " + " and ".join(
-            f"{value:.2f} ({v})" for v, value in zip(VIEWS, e.finger_past_tip, strict=True))
-            + f" of what lies past their tips looks like the finger (> {q.max_finger_past_tip})")
-    if e.ray_gap_mm > q.max_ray_gap_mm:
-        reasons.append(f"the views' tips do not meet (rays {e.ray_gap_mm:.1f} mm apart > {q.max_ray_gap_mm})")
+    reasons = [f"solver: {failure}"] if failure else []
+    reasons += evidence_reasons(FrontEvidence() if evidence is None else evidence, q)
     for v, value, err in zip(VIEWS, ious, tip_errors_px, strict=True):
         if not value >= q.min_iou:
             reasons.append(f"IoU {v} {value:.2f} < {q.min_iou}")
@@ -485,8 +495,11 @@ def judge_track(
 
     Parameters
     ----------
-    tips : ``(N, 3)`` each frame's fitted tip (mm), consecutive frames.
-    fitted : ``(N,)`` frames with a fit (the others are ignored and get no reasons).
+    tips : ``(N, 3)`` each frame's fitted tip (mm), consecutive frames; not finite where a
+        frame up for a fit has none (refused by its evidence, or a solve gone astray).
+    fitted : ``(N,)`` frames up for a fit (the others, frames without a finger in both views,
+        are ignored and get no reasons). Those without a finite tip fail, with their
+        evidence's reasons (:func:`evidence_reasons`), and count as failed neighbours.
     failures : per frame, the solver's outcome where it left no usable pose, else ``""``.
     ious, tip_errors_px : ``(N, V)`` per view.
     quality, smooth : the thresholds, and how the fits that pass are smoothed.
@@ -499,13 +512,15 @@ def judge_track(
     :class:`TrackJudgement`.
     """
     tips = np.asarray(tips, np.float64)
-    fitted = np.asarray(fitted, bool) & np.all(np.isfinite(tips), axis=1)
-    jumps = neighbour_jumps(tips, fitted)
+    fitted = np.asarray(fitted, bool)
+    has_fit = fitted & np.all(np.isfinite(tips), axis=1)
+    jumps = neighbour_jumps(tips, has_fit)
     n = len(tips)
     evidence = FrontEvidence.for_frames(n) if evidence is None else evidence
     reasons = [quality_reasons(failures[i], ious[i], tip_errors_px[i], jumps[i], quality, fps, evidence=evidence[i])
+               if has_fit[i] else (evidence_reasons(evidence[i], quality) or ["solver: non-finite pose"])
                if fitted[i] else [] for i in range(n)]
-    use = fitted & np.array([not r for r in reasons], bool)
+    use = has_fit & np.array([not r for r in reasons], bool)
     # Outliers from the trend, the worst first: an outlier also pulls its neighbours' trends.
     for _ in range(len(tips)):
         trends, scale = trend_deviations(tips, use, quality.trend_half_window)

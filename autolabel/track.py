@@ -14,14 +14,16 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._progress import StageTimes
 from .conventions import VIEWS
 from .fit import fit_sequence, result_name
 from .meshes import Mesh, MeshArrays
-from .quality import FrontEvidence, TrackJudgement, judge_track, measure_fits
+from .quality import FrontEvidence, TrackJudgement, evidence_reasons, judge_track, measure_fits
 from .session import MaskSource, Session
 from .targets import FramePrep, frame_targets, prepare_frame
 
@@ -122,6 +124,11 @@ def fit_frames(
     with times("targets"):  # the start hypotheses are scored in the fit, where needed
         frames = jax.block_until_ready(frame_targets(padded, rig, session.hand, session.digit, arrays, fs,
                                                      settings.init, score=False))
+        refused = np.zeros(len(padded), bool)
+        if not settings.fit_refused:
+            quality = settings.quality.for_masks(segmented=not session.has_masks)
+            refused = np.array([not p.reason and bool(evidence_reasons(p.evidence, quality)) for p in padded])
+            frames = eqx.tree_at(lambda f: f.valid, frames, frames.valid & jnp.asarray(~refused))
     cams = rig.stacked(VIEWS)
     with times("fit"):
         out = jax.block_until_ready(fit_sequence(arrays, cams, frames, fs, lanes=lanes, run_length=run_length))
@@ -129,8 +136,11 @@ def fit_frames(
         iou, tip_uv = measure_fits(out.pose, arrays, cams, frames.views, fs.silhouette)
         R = np.asarray(out.pose.rotation, np.float64)
         tip = R @ np.asarray(mesh.tip, np.float64) + np.asarray(out.pose.translation, np.float64)
-        got = FittedFrames(padded, R, tip, np.asarray(out.loss), np.asarray(out.steps), np.asarray(out.result),
-                           np.asarray(out.usable), np.asarray(iou, np.float64), np.asarray(tip_uv, np.float64))
+        # A refused frame keeps its start pose: no fit to show, judge or smooth.
+        nan = np.where(refused, np.nan, 1.0)
+        iou, tip_uv = np.asarray(iou, np.float64) * nan[:, None], np.asarray(tip_uv, np.float64) * nan[:, None, None]
+        got = FittedFrames(padded, R * nan[:, None, None], tip * nan[:, None], np.asarray(out.loss) * nan,
+                           np.asarray(out.steps), np.asarray(out.result), np.asarray(out.usable), iou, tip_uv)
     return got[:n]
 
 
@@ -142,16 +152,18 @@ def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJu
 
     Returns
     -------
-    (verdict, fitted, tip_error_px) : the judgement, ``(N,)`` the frames with a finite fit,
-        ``(N, V)`` the projected tips' distances from the detected 2D tips.
+    (verdict, fitted, tip_error_px) : the judgement, ``(N,)`` the frames up for a fit (a
+        finger in both views; refused ones included), ``(N, V)`` the projected tips' distances
+        from the detected 2D tips.
     """
     preps = track.preps
     tips_2d = np.stack([p.tips for p in preps])
-    fitted = np.array([not p.reason for p in preps]) & np.all(np.isfinite(track.tip), axis=1) & np.isfinite(track.loss)
+    fitted = np.array([not p.reason for p in preps])
     failures = ["" if track.usable[i] else result_name(track.result[i]) for i in range(len(preps))]
     tip_err = np.linalg.norm(track.tip_uv - tips_2d, axis=-1)
     quality = settings.quality.for_masks(segmented=not session.has_masks)
-    verdict = judge_track(track.tip, fitted, failures, track.iou, tip_err, quality, settings.smooth,
+    tips = np.where(np.isfinite(track.loss)[:, None], track.tip, np.nan)
+    verdict = judge_track(tips, fitted, failures, track.iou, tip_err, quality, settings.smooth,
                           session.fps, evidence=FrontEvidence.stack([p.evidence for p in preps]))
     return verdict, fitted, tip_err
 

@@ -12,7 +12,11 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 ms per frame in each stage.
 
     python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1] [--repeat 1]
-                                      [--noise]
+                                      [--noise | --raw SCENE]
+
+With ``--raw SCENE`` the sessions are raw frames (:func:`autolabel.synth.make_raw_session`,
+e.g. ``desk``: a wooden desk, the rest of the hand, a shadow), which the CLI cuts into views
+and segments with the built-in segmenter, as a user's raw capture is labelled.
 
 Measured (2026-12-16, 2-core CPU, ``--short 64 --long 256``): 7.58 frames/s marginal with the
 CLI's default (two workers, the session split between them), 4.41 with ``--jobs 1``; in this
@@ -61,6 +65,15 @@ the default's workers until the cache kept a folder per core count
 (:mod:`autolabel.cache`): timed directly, ``autolabel label --jobs 1`` on a 192-frame
 noisy session after a default run took 27.7–28.3 s with c78ed7b, 21.8 s with this code
 (its first run, 28.1 s, compiled its own).
+Frames that the front end's evidence already rejects left unfitted
+(``LabelSettings.fit_refused`` off), against 2dbeed5 (``--raw desk --short 64 --long 192
+--repeat 2``): 13.96 → 11.59 frames/s with the defaults and 11.27 → 14.38 with ``--jobs 1``,
+rounds 10.08–17.84 and 9.25–18.75: the marginal rate of raw sessions, whose preprocessing and
+segmentation add to the scatter, says nothing at this size. In one process instead
+(``label_sessions``, ``jobs=1``), the 16 sessions of ``bench_raw.py --seed 13`` with its
+learned segmenter, the two checkouts alternating twice: fit 86.0 and 114.5 → 61.5 and 78.5 ms
+a frame (0.69–0.72×), 7.09 and 5.33 → 8.36 and 6.50 frames/s overall (1.18–1.22×); masks
+(the network) 32–43 ms, tips 14–21.
 """
 
 from __future__ import annotations
@@ -129,6 +142,10 @@ def main(argv=None) -> int:
                     help="comma-separated --jobs values this checkout's CLI is timed with (default: its own default)")
     ap.add_argument("--noise", action="store_true",
                     help="masks with a segmenter's kind of errors (synth.MaskNoise), as most users' masks have")
+    ap.add_argument("--raw", metavar="SCENE", choices=sorted(synth.SCENES),
+                    help="raw sessions of this scene instead (synth.make_raw_session: frames only, no views or "
+                         "masks), labelled as users label theirs: cut into views and segmented by the built-in "
+                         "segmenter")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds; each times every row once, in turn, so that drifts of the machine's speed hit "
                          "all rows alike (the median is reported)")
@@ -145,10 +162,18 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_label_"))
     t0 = time.perf_counter()
     noise = synth.MaskNoise() if args.noise else None
-    short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1, noise=noise).path
-    long = synth.make_session(tmp / "long", "right", "index", "tap", args.long, rgb=True, seed=2, noise=noise).path
+    if args.raw:
+        short, long = (synth.make_raw_session(tmp / name, "right", "index", "tap", n, synth.SCENES[args.raw],
+                                              seed=seed).path
+                       for name, n, seed in (("short", args.short, 1), ("long", args.long, 2)))
+        kind = f"raw frames of the {args.raw!r} scene"
+    else:
+        short = synth.make_session(tmp / "short", "right", "index", "tap", args.short, rgb=True, seed=1,
+                                   noise=noise).path
+        long = synth.make_session(tmp / "long", "right", "index", "tap", args.long, rgb=True, seed=2, noise=noise).path
+        kind = f"views + {'noisy ' if noise else ''}masks"
     print(f"jax {jax.__version__} on {jax.devices()[0]}; sessions of {args.short} and {args.long} frames "
-          f"(views + {'noisy ' if noise else ''}masks) made in {time.perf_counter() - t0:.0f} s")
+          f"({kind}) made in {time.perf_counter() - t0:.0f} s")
 
     rows = [(f"this checkout, --jobs {j or 'default'}", None, j) for j in jobs]
     if args.baseline:  # the baseline with the same --jobs values, first

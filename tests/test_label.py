@@ -464,18 +464,26 @@ def test_an_unreadable_view_costs_its_frame_with_the_segmenter(tmp_path):
     assert np.isfinite(d["loss"]).sum() >= 2, list(d["reason"])  # the other finger frames are fitted
 
 
-def test_a_displaced_frame_is_rejected_and_relabelled_from_its_neighbours(tmp_path):
+@pytest.mark.parametrize("fit_refused", [False, True])
+def test_a_displaced_frame_is_rejected_and_relabelled_from_its_neighbours(tmp_path, fit_refused):
     truth = synth.make_session(tmp_path / "s", "right", "index", "tap", 12, rgb=True)
     # Frame 6's masks moved by 24 px in both views: a gross segmentation failure.
     for v in VIEWS:
         p = truth.path / "masks" / v / f"{truth.stems[6]}.png"
         cv2.imwrite(str(p), np.roll(_read_gray(p), 24, axis=1))
     out = tmp_path / "s.parquet"
-    label_sessions([truth.path], out, SETTINGS, progress=False)
+    label_sessions([truth.path], out, dataclasses.replace(SETTINGS, fit_refused=fit_refused), progress=False)
     d = load(out)
     i = int(np.flatnonzero(d["frame"] == truth.stems[6])[0])
-    assert not d["accepted"][i] and ("IoU" in d["reason"][i] or "off trend" in d["reason"][i]), d["reason"][i]
-    assert np.linalg.norm(d["tip_fit"][i] - truth.tip[6]) > 5.0
+    # The masks lie over the background, and their tips' rays miss: the front end's evidence
+    # rejects the frame before any fit; fitted anyway, the fit misses too.
+    assert not d["accepted"][i] and "not skin under the rear mask" in d["reason"][i], d["reason"][i]
+    assert "the views' tips do not meet" in d["reason"][i], d["reason"][i]
+    if fit_refused:
+        assert "IoU" in d["reason"][i] or "off trend" in d["reason"][i], d["reason"][i]
+        assert np.linalg.norm(d["tip_fit"][i] - truth.tip[6]) > 5.0 and d["steps"][i] > 0
+    else:
+        assert np.isnan(d["tip_fit"][i]).all() and d["steps"][i] == 0 and d["result"][i] == "not_fitted"
     assert np.linalg.norm(d["tip"][i] - truth.tip[6]) < 2.5  # the label its neighbours predict
     others = np.delete(np.arange(len(d["frame"])), i)
     assert d["accepted"][others].all(), d["reason"][others]

@@ -291,6 +291,32 @@ def test_masks_autolabel_segmented_are_held_to_a_higher_iou():
     assert np.flatnonzero(~made.accepted).tolist() == [8, 9, 10]
 
 
+def test_a_frame_refused_by_its_evidence_judges_as_if_its_fit_had_failed():
+    # The 40-frame track above with 20-24's fits left out (NaN tips, as a refused frame has):
+    # the same verdicts, reasons and labels, since the evidence alone rejected those frames.
+    # Frames 31-33 have no finger: still ignored. A frame up for a fit without a finite tip
+    # and no evidence against it failed in the solver.
+    t = np.arange(40, dtype=np.float64)
+    track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1) + np.random.default_rng(0).normal(0, 0.2, (40, 3))
+    fitted = np.ones(40, bool)
+    fitted[31:34] = False
+    gaps = np.full(40, 1.0)
+    gaps[20:25] = 14.0
+    refused = track.copy()
+    refused[20:25] = np.nan
+    q = QualitySettings(confirm_run_ends=True)
+    scores = (np.full((40, 2), 0.9), np.full((40, 2), 1.0))
+    fit = judge_track(track, fitted, [""] * 40, *scores, q, evidence=_gaps(gaps))
+    skip = judge_track(refused, fitted, [""] * 40, *scores, q, evidence=_gaps(gaps))
+    assert skip.reasons == fit.reasons and np.array_equal(skip.accepted, fit.accepted)
+    assert skip.reasons[22] == ["the views' tips do not meet (rays 14.0 mm apart > 3.0)"]
+    assert skip.half_window > 0 and np.allclose(skip.tips, fit.tips)  # the labels their neighbours predict
+    line = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
+    assert np.all(np.linalg.norm(skip.tips[20:25] - line[20:25], axis=1) < 1.0)
+    lost = judge_track(refused, fitted, [""] * 40, *scores, q)  # no evidence against them
+    assert lost.reasons[22] == ["solver: non-finite pose"] and lost.reasons[19] == [RUN_END]
+
+
 def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
     # Rays 2.5 mm apart: within what rough given masks' tips reach, beyond what autolabel's own
     # masks reach where their tips are right.
