@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import jax
@@ -95,6 +95,26 @@ class FrontEvidence:
     def __getitem__(self, index) -> FrontEvidence:
         """Return the evidence of one frame (or of a slice of frames) of a track."""
         return FrontEvidence(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
+
+    def columns(self) -> dict[str, float]:
+        """Return one frame's evidence as the dataset's columns (``skin_rear``, ..., ``ray_gap_mm``)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value.ndim:
+                out.update({f"{f.name}_{v}": float(x) for v, x in zip(VIEWS, value, strict=True)})
+            else:
+                out[f.name] = float(value)
+        return out
+
+    @classmethod
+    def from_columns(cls, table: Mapping[str, np.ndarray]) -> FrontEvidence:
+        """Build the evidence of a dataset's rows ``(N,)`` from its columns (:meth:`columns`; NaN where absent)."""
+        n = len(next(iter(table.values())))
+        def column(name):
+            return np.asarray(table[name], np.float64) if name in table else np.full(n, np.nan)
+        return cls(**{f.name: np.stack([column(f"{f.name}_{v}") for v in VIEWS], axis=1)
+                      if getattr(cls(), f.name).ndim else column(f.name) for f in dataclasses.fields(cls)})
 
 
 @dataclass(frozen=True)

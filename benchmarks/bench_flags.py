@@ -25,7 +25,10 @@ good fits with them, and the smoothed labels are worse for it; such fits are smo
 instead. Labelling 3.2 frames/s, compilation included. Again on 2026-12-16 (the same
 sessions; the pipeline has changed since): 5 bad labels, all rejected, 5.6 % of good ones
 rejected, 354 of 380 fitted accepted, median 1.59 mm, p95 3.49 mm, max 4.78 mm; the same with
-``min_confirming`` 1 (the neighbour rule of before) as with its default 3.
+``min_confirming`` 1 (the neighbour rule of before) as with its default 3. Since the rows
+carry the front end's evidence (``autolabel.datasets.EVIDENCE_COLUMNS``) the replay judges
+all of it, not the ray gap alone: on 2026-12-24, 5 bad labels, all rejected, 5.6 % of good
+ones rejected, 354 of 380 fitted accepted, median 1.59 mm, p95 3.57 mm, max 4.78 mm.
 """
 
 from __future__ import annotations
@@ -41,13 +44,10 @@ import jax
 import numpy as np
 
 from autolabel import synth
-from autolabel.conventions import VIEWS
 from autolabel.datasets import load
 from autolabel.fit import USABLE_RESULTS
-from autolabel.geometry import triangulate
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.quality import FrontEvidence, QualitySettings, judge_track
-from autolabel.rig import load_rig
 
 BAD_MM = 5.0
 OFF = QualitySettings(min_iou=0.0, max_tip_error_px=np.inf, max_jump_mm=np.inf, max_trend_ratio=np.inf,
@@ -94,7 +94,7 @@ def main() -> None:
         print(f"labelled {len(names)} sessions, {n * len(names)} frames, in {seconds:.0f} s "
               f"({n * len(names) / seconds:.1f} frames/s, compilation included)")
     d = load(tmp / "all.parquet")
-    fitted = np.isfinite(d["loss"])
+    fitted = np.isfinite(d["loss"]) | (d["result"] == "not_fitted")  # refused frames are up for a fit too
     true_tip = np.full((len(fitted), 3), np.nan)
     tracks = []  # (rows of the track, which of them the chunk writes), as label_sessions judges them
     for name, tr in truths.items():
@@ -108,13 +108,8 @@ def main() -> None:
             tracks.append((rows[lo:hi], own))
     failures = ["" if r in USABLE_RESULTS else r for r in d["result"]]
     ious = np.stack([d["iou_rear"], d["iou_top"]], axis=1)
-    # The views' ray gap as the front end measured it: of the 2D tips each row carries.
-    gaps = np.full(len(fitted), np.nan)
-    for name, tr in truths.items():
-        cams = [load_rig(tr.path / "rig.json")[v] for v in VIEWS]
-        for i in np.flatnonzero(d["session"] == name):
-            if np.isfinite(d["tip_2d"][i]).all():
-                gaps[i] = triangulate(cams, d["tip_2d"][i])[1]
+    # What the front end measured (skin, tip caps, widths, the views' ray gap), as the rows carry it.
+    evidence = FrontEvidence.from_columns(d)
     tip_err = np.stack([d["tip_error_2d_rear"], d["tip_error_2d_top"]], axis=1)
 
     def replay(q: QualitySettings):
@@ -124,7 +119,7 @@ def main() -> None:
         sigma = np.full(len(fitted), np.nan)
         for rows, own in tracks:
             v = judge_track(d["tip_fit"][rows], fitted[rows], [failures[i] for i in rows], ious[rows], tip_err[rows],
-                            q, base.smooth, evidence=FrontEvidence.for_frames(len(rows), ray_gap_mm=gaps[rows]))
+                            q, base.smooth, evidence=evidence[rows])
             acc = v.accepted
             w = rows[own]
             accepted[w] = acc[own]

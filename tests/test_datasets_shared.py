@@ -27,6 +27,7 @@ import pytest
 from test_datasets import META, SIZE, _rows, _session
 
 from autolabel.datasets import (
+    EVIDENCE_COLUMNS,
     FORMAT,
     DatasetError,
     DatasetWarning,
@@ -425,6 +426,25 @@ def test_format_1_reads_refuses_to_resume_and_merges_into_format_2(tmp_path):
     assert set(pq.read_table(new).column("session_path").to_pylist()) == {"../captures/s01"}
     np.testing.assert_array_equal(load(new)["tip"], d["tip"])
     assert (new / MASKS_DIR / "s01" / "top" / "000000.png").is_file()
+
+
+def test_a_dataset_from_before_the_evidence_columns_reads_them_as_nan_and_merges(tmp_path):
+    folder, other = _session(tmp_path / "captures", "s01", 4), _session(tmp_path / "captures", "s02", 4)
+    old = _dataset(tmp_path / "old.parquet", folder)
+    for part in old.glob("part-*.parquet"):  # as a writer before the evidence columns wrote it
+        table = pq.read_table(part)
+        pq.write_table(table.drop_columns(list(EVIDENCE_COLUMNS)).replace_schema_metadata(table.schema.metadata), part)
+    assert not set(EVIDENCE_COLUMNS) & set(pq.read_table(next(old.glob("part-*.parquet"))).column_names)
+    d = load(old)
+    assert all(np.isnan(d[c]).all() and d[c].shape == (4,) for c in EVIDENCE_COLUMNS)
+    assert np.isnan(read_table(old, columns=["ray_gap_mm"]).column("ray_gap_mm").to_numpy()).all()
+    new = _dataset(tmp_path / "new.parquet", other, session_id="s02")
+    both = load([old, new])  # the older one beside one with the columns
+    assert sorted(set(both["session_id"])) == ["s01", "s02"] and np.isnan(both["skin_rear"]).all()
+    merged = tmp_path / "merged.parquet"
+    merge_datasets([old, new], merged)
+    assert set(EVIDENCE_COLUMNS) <= set(pq.read_table(next(merged.glob("part-*.parquet"))).column_names)
+    np.testing.assert_array_equal(load(merged)["tip"], both["tip"])
 
 
 # -- trainers' tools -------------------------------------------------------------------------------------

@@ -479,6 +479,10 @@ def test_a_displaced_frame_is_rejected_and_relabelled_from_its_neighbours(tmp_pa
     # rejects the frame before any fit; fitted anyway, the fit misses too.
     assert not d["accepted"][i] and "not skin under the rear mask" in d["reason"][i], d["reason"][i]
     assert "the views' tips do not meet" in d["reason"][i], d["reason"][i]
+    # The rows carry the evidence the checks judged: this frame's figures, as its reason gives them.
+    assert f"rays {d['ray_gap_mm'][i]:.1f} mm apart" in d["reason"][i] and d["skin_rear"][i] < 0.25
+    others_gaps = np.delete(d["ray_gap_mm"], i)
+    assert np.all(others_gaps <= 3.0) and np.all(np.delete(d["skin_rear"], i) >= 0.25), others_gaps
     if fit_refused:
         assert "IoU" in d["reason"][i] or "off trend" in d["reason"][i], d["reason"][i]
         assert np.linalg.norm(d["tip_fit"][i] - truth.tip[6]) > 5.0 and d["steps"][i] > 0

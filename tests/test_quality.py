@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from autolabel.datasets import EVIDENCE_COLUMNS
 from autolabel.quality import (
     FrontEvidence,
     QualitySettings,
@@ -334,3 +335,17 @@ def test_masks_autolabel_segmented_are_held_to_a_smaller_ray_gap():
     made = judge_track(*args, strict, evidence=_gaps(gaps))
     assert made.reasons[9] == [f"the views' tips do not meet (rays 2.5 mm apart > {q.max_ray_gap_mm_segmented})"]
     assert made.accepted.sum() == 27 and not made.accepted[8:11].any()
+
+
+def test_front_evidence_as_dataset_columns_and_back():
+    e = FrontEvidence(skin=[0.9, 0.8], tip_not_skin=[0.1, 0.2], tip_width=[0.7, np.nan], finger_past_tip=[0.3, 0.4],
+                      ray_gap_mm=1.5)
+    columns = e.columns()
+    assert tuple(columns) == EVIDENCE_COLUMNS  # the dataset's names, in its order
+    assert columns["skin_top"] == 0.8 and columns["ray_gap_mm"] == 1.5 and np.isnan(columns["tip_width_top"])
+    rows = {name: np.array([value, 2 * value]) for name, value in columns.items() if name != "skin_rear"}
+    back = FrontEvidence.from_columns(rows)
+    np.testing.assert_array_equal(back.ray_gap_mm, [1.5, 3.0])
+    np.testing.assert_array_equal(back.skin[:, 1], [0.8, 1.6])
+    assert np.isnan(back.skin[:, 0]).all()  # a column the table lacks is not known
+    np.testing.assert_array_equal(back[0].finger_past_tip, e.finger_past_tip)

@@ -32,13 +32,13 @@ from ._export import export_npz, export_parquet
 from ._merge import MergeReport, merge_datasets
 from ._mixup import mixup, mixup_pairs
 from ._reader import DatasetWarning, FrameDataset, iter_batches, label_to_class, load, metadata, read_table
-from ._schema import CLASS_NAMES, FORMAT, SCHEMA, dataset_mesh_arrays, make_row, mesh_metadata
+from ._schema import CLASS_NAMES, EVIDENCE_COLUMNS, FORMAT, SCHEMA, dataset_mesh_arrays, make_row, mesh_metadata
 from ._session_id import assign_session_ids, default_session_id, session_id_of
 from ._writer import DatasetWriter
 
 __all__ = [
-    "CLASS_NAMES", "FORMAT", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter", "FrameDataset",
-    "MergeReport", "assign_session_ids", "dataset_mesh_arrays", "default_session_id", "export_npz",
+    "CLASS_NAMES", "EVIDENCE_COLUMNS", "FORMAT", "SCHEMA", "DatasetError", "DatasetWarning", "DatasetWriter",
+    "FrameDataset", "MergeReport", "assign_session_ids", "dataset_mesh_arrays", "default_session_id", "export_npz",
     "export_parquet", "iter_batches", "label_to_class", "load", "make_row", "merge_datasets", "mesh_metadata",
     "metadata", "mixup", "mixup_pairs", "read_table", "session_id_of",
 ]

@@ -48,6 +48,7 @@ from ..io import read_rgb
 from ._paths import resolve_path
 from ._schema import (
     CLASS_NAMES,
+    EVIDENCE_COLUMNS,
     FORMAT_V1,
     SCHEMA,
     VIEWS,
@@ -208,11 +209,17 @@ def metadata(path: Sources, session: str | None = None) -> dict[str, Any]:
 
 
 # -- tables --------------------------------------------------------------------------------
-def _upgrade(table: pa.Table) -> pa.Table:
-    """Give a format-1 table the columns format 2 added (``session_id`` = ``session``)."""
+def _upgrade(table: pa.Table, columns: Sequence[str] | None = None) -> pa.Table:
+    """Give an older table the columns added since: format 2's ``session_id`` (= ``session``), the evidence (NaN).
+
+    ``columns``: the ones asked for (None: all).
+    """
     if "session_id" not in table.column_names and "session" in table.column_names:
         at = table.column_names.index("session") + 1
         table = table.add_column(at, SCHEMA.field("session_id"), table.column("session"))
+    for name in EVIDENCE_COLUMNS:
+        if name not in table.column_names and (columns is None or name in columns):
+            table = table.append_column(SCHEMA.field(name), pa.array(np.full(table.num_rows, np.nan, np.float32)))
     return table
 
 
@@ -263,7 +270,7 @@ def _read_one(path: Path, columns: list[str] | None, accepted_only: bool, root: 
             wanted = [c for c in dict.fromkeys([*columns, *_SORT_KEYS, "session"]) if c in present]
         accepted = (ds.field("accepted") == True) if accepted_only else None  # noqa: E712
         table = dataset.to_table(columns=wanted, filter=accepted)
-    table = _upgrade(table).replace_schema_metadata(None)
+    table = _upgrade(table, columns).replace_schema_metadata(None)
     return _resolve_paths(table, dataset_root(path), session_root_of(path, root))
 
 

@@ -54,6 +54,13 @@ def _field(name: str, type_: pa.DataType | tuple, unit: str | None = None) -> pa
     return pa.field(name, type_, nullable=True, metadata=meta)
 
 
+#: The front end's evidence on a frame (:class:`autolabel.quality.FrontEvidence`), one column
+#: per figure and view: what the checks of its masks and tips judged, NaN where not measured.
+EVIDENCE_COLUMNS = (
+    *(f"{name}_{view}" for name in ("skin", "tip_not_skin", "tip_width", "finger_past_tip") for view in VIEWS),
+    "ray_gap_mm",
+)
+
 SCHEMA = pa.schema([
     _field("session", pa.string()),
     _field("session_id", pa.string()),
@@ -84,12 +91,14 @@ SCHEMA = pa.schema([
     _field("contact", _vec(3, unit="mm")),
     _field("touch_error_mm", pa.float32(), "mm"),
     _field("touch_height_mm", pa.float32(), "mm"),
+    *(_field(name, pa.float32(), "mm" if name.endswith("_mm") else None) for name in EVIDENCE_COLUMNS),
 ])
 """The columns of every dataset file, in this order."""
 
-#: Columns a row may leave out, with their defaults: the touch columns came later, and rows
-#: built without them (by hand, by an older writer) still validate.
-OPTIONAL = {"touch": None, "contact": None, "touch_error_mm": math.nan, "touch_height_mm": math.nan}
+#: Columns a row may leave out, with their defaults: the touch and evidence columns came
+#: later, and rows built without them (by hand, by an older writer) still validate.
+OPTIONAL = {"touch": None, "contact": None, "touch_error_mm": math.nan, "touch_height_mm": math.nan,
+            **dict.fromkeys(EVIDENCE_COLUMNS, math.nan)}
 
 COLUMNS = tuple(SCHEMA.names)
 VECTOR_SIZES = {f.name: f.type.list_size for f in SCHEMA if pa.types.is_fixed_size_list(f.type)}
@@ -129,6 +138,7 @@ def make_row(
     contact=None,
     touch_error_mm: float = math.nan,
     touch_height_mm: float = math.nan,
+    evidence: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """One validated dataset row; absent vectors and figures become NaN.
 
@@ -157,6 +167,8 @@ def make_row(
         plane (:func:`autolabel.touches.contact_point`); its ``z`` is the height above it.
     touch_error_mm, touch_height_mm : at frames with a touch, the contact point's in-plane
         distance from the touch and its height above the screen (:func:`autolabel.touches.touch_errors`).
+    evidence : the front end's figures by column name (:data:`EVIDENCE_COLUMNS`,
+        :meth:`autolabel.quality.FrontEvidence.columns`); those left out are NaN.
 
     Returns
     -------
@@ -182,7 +194,10 @@ def make_row(
         mask_rear=mask_rear, mask_top=mask_top, touch=touch, contact=contact, touch_error_mm=touch_error_mm,
         touch_height_mm=touch_height_mm,
     )
-    return _normalise_row(row, "make_row")
+    unknown = sorted(set(evidence or {}) - set(EVIDENCE_COLUMNS))
+    if unknown:
+        raise DatasetError(f"make_row: unknown evidence column(s) {unknown}; they are {list(EVIDENCE_COLUMNS)}")
+    return _normalise_row({**row, **(evidence or {})}, "make_row")
 
 
 def _vector(value, n: int, where: str) -> np.ndarray:

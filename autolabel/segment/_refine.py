@@ -38,7 +38,11 @@ def refine_boundary(image: np.ndarray, mask: np.ndarray, radius: int = 3, iterat
     image : ``(H, W, 3)`` ``uint8`` RGB view.
     mask : ``(H, W)`` bool prior mask.
     radius : half-width of the band GrabCut may relabel (px); 0 returns ``mask``.
-    iterations : GrabCut iterations.
+    iterations : GrabCut iterations. Refining is two thirds of a learned segmenter's time (on
+        ``bench_raw``'s 256 px views: network 6 ms a view, this 11–16 ms); 1 iteration halves
+        it (top view 14.3 → 6.9 ms), but labelling seed 12's sessions (learned) with it
+        accepted a label 6.2 mm off (flat-noisy left index; 404 accepted against 403, none off
+        before) and seed 13's 344 against 347: not the default.
 
     Returns
     -------
