@@ -212,6 +212,20 @@ p95 in mm): seed 12 learned 435 → 403, 2 → 0, 0.71 → 0.68, 2.37 → 2.01; 
 474 → 440, 0, 0.65 → 0.61, 1.95 → 1.90; built-in 445 → 422, 0, 0.62 → 0.61, 1.41 → 1.27;
 photoreal 7 → 6, 0, 2.61 → 3.19; given noisy masks (the rule is off for them) unchanged.
 
+Another seed no check was chosen on (2026-12-24, ``--seed 13 --segmenters built-in,learned``,
+the code of 2dbeed5, with the rule above): built-in 429 accepted, median 0.59 mm, p95 1.56;
+learned (50 masks) 347 accepted, median 0.58 mm, p95 2.17 (flat thumbs 35–72 %, desk thumbs
+9–13 %, cluttered thumbs 0 %, mask IoU 0.47–0.75 there); **0 labels > 5 mm and 0 no-finger
+frames accepted** by either. With the frames that the evidence rejects left unfitted
+(``LabelSettings.fit_refused`` off), every kept set labelled again: the same accepted
+frames on seeds 11, 12 and 13 (both segmenters), seed 0 built-in, photoreal and given masks;
+seed 0 learned 440 → 437 (3 labels of 2.7–3.3 mm lost); 0 labels > 5 mm throughout; the
+solver's steps 0.60–0.88× (photoreal 0.32×). Tried and not taken: the built-in segmenter's
+masks refined as the network's (:func:`~autolabel.segment.refine_boundary`, 3 px): mask IoU
+on seed 13's flat sessions 0.96 → 0.98, flat-noisy 0.94 → 0.95–0.97, accepted 429 → 449, 402
+→ 404, 422 → 432 (seeds 13, 12, 0), median 0.59 → 0.49 mm (seed 13), but **2, 7 and 1 labels
+> 5 mm**, all in flat-noisy sessions.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
