@@ -217,8 +217,8 @@ def judged_rows(
         base: dict[str, Any] = dict(
             session=session.name, session_id=session_id, frame=p.stem, index=first + i,
             hand=session.hand, digit=session.digit,
-            label=p.label or session.digit, session_path=str(session.path), touch=touch[i])
-        base["evidence"] = p.evidence.columns()
+            label=p.label or session.digit, session_path=str(session.path), touch=touch[i],
+            evidence=p.evidence.columns())
         if p.reason:
             rows.append(make_row(**base, reason=p.reason, tip_2d_rear=_finite_or_none(p.tips[0]),
                                  tip_2d_top=_finite_or_none(p.tips[1])))

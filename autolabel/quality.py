@@ -110,11 +110,13 @@ class FrontEvidence:
     @classmethod
     def from_columns(cls, table: Mapping[str, np.ndarray]) -> FrontEvidence:
         """Build the evidence of a dataset's rows ``(N,)`` from its columns (:meth:`columns`; NaN where absent)."""
-        n = len(next(iter(table.values())))
+        n, unknown = len(next(iter(table.values()))), cls()
+
         def column(name):
             return np.asarray(table[name], np.float64) if name in table else np.full(n, np.nan)
+
         return cls(**{f.name: np.stack([column(f"{f.name}_{v}") for v in VIEWS], axis=1)
-                      if getattr(cls(), f.name).ndim else column(f.name) for f in dataclasses.fields(cls)})
+                      if getattr(unknown, f.name).ndim else column(f.name) for f in dataclasses.fields(cls)})
 
 
 @dataclass(frozen=True)

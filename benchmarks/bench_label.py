@@ -140,12 +140,13 @@ def main(argv=None) -> int:
     ap.add_argument("--lanes", type=int, default=1)
     ap.add_argument("--jobs", default="default,1",
                     help="comma-separated --jobs values this checkout's CLI is timed with (default: its own default)")
-    ap.add_argument("--noise", action="store_true",
-                    help="masks with a segmenter's kind of errors (synth.MaskNoise), as most users' masks have")
-    ap.add_argument("--raw", metavar="SCENE", choices=sorted(synth.SCENES),
-                    help="raw sessions of this scene instead (synth.make_raw_session: frames only, no views or "
-                         "masks), labelled as users label theirs: cut into views and segmented by the built-in "
-                         "segmenter")
+    inputs = ap.add_mutually_exclusive_group()
+    inputs.add_argument("--noise", action="store_true",
+                        help="masks with a segmenter's kind of errors (synth.MaskNoise), as most users' masks have")
+    inputs.add_argument("--raw", metavar="SCENE", choices=sorted(synth.SCENES),
+                        help="raw sessions of this scene instead (synth.make_raw_session: frames only, no views "
+                             "or masks), labelled as users label theirs: cut into views and segmented by the "
+                             "built-in segmenter")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds; each times every row once, in turn, so that drifts of the machine's speed hit "
                          "all rows alike (the median is reported)")
