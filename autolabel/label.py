@@ -538,8 +538,10 @@ def _write_chunk(writer: DatasetWriter, session: Session, sid: str, result: Chun
         if masks:
             for j, v in enumerate(VIEWS):
                 row[f"mask_{v}"] = writer.write_mask(sid, v, row["frame"], masks[j])
-    writer.write_chunk(sid, result.chunk, result.rows, metadata={"rig": {sid: session.rig.to_json()},
-                                                                "finger_scale": {sid: dict(result.finger_scale)}})
+    writer.write_chunk(sid, result.chunk, result.rows, metadata={
+        "rig": {sid: session.rig.to_json()}, "finger_scale": {sid: dict(result.finger_scale)},
+        # Which IoU and evidence thresholds applied (QualitySettings.for_masks), for the report.
+        "masks": {sid: "given" if session.has_masks else "segmented"}})
 
 
 @dataclass

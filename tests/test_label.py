@@ -28,6 +28,7 @@ from autolabel.errors import RigError, SessionError
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.meshes import builtin
 from autolabel.preprocess import roi_is_mirrored, view_homography
+from autolabel.report import load_fits
 from autolabel.session import open_session
 
 pytestmark = pytest.mark.slow  # labels or fits whole sessions
@@ -348,6 +349,12 @@ def test_session_without_masks_uses_the_builtin_segmenter(tmp_path):
     given = synth.make_session(tmp_path / "given", "right", "index", "tap", n, rgb=True, no_finger_frames=n_empty)
     label_sessions([given.path], tmp_path / "given.parquet", impossible, progress=False)
     assert load(tmp_path / "given.parquet")["accepted"].sum() >= n - 1
+
+    # The report draws the threshold that applied: the dataset says where the masks came from.
+    ours, theirs = load_fits(tmp_path / "strict.parquet"), load_fits(tmp_path / "given.parquet")
+    assert ours.segmented(ours.sessions[0]) is True and theirs.segmented(theirs.sessions[0]) is False
+    assert ours.quality_for(ours.sessions[0])["min_iou"] == 0.999
+    assert theirs.quality_for(theirs.sessions[0])["min_iou"] == SETTINGS.quality.min_iou < 0.999
 
 
 # ----------------------------------------------------------------------------- bad input

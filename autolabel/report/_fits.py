@@ -22,10 +22,13 @@ from ..conventions import DIGITS, VIEWS
 from ..datasets import DatasetError, load, metadata
 from ..datasets._reader import dataset_root, read_mask, read_view_image, view_image_path
 from ..datasets._schema import dataset_mesh_arrays
+from ..errors import SettingsError
 from ..geometry import depth_of, project_points
 from ..meshes import Mesh, builtin
+from ..quality import QualitySettings
 from ..rasterizer import Camera, SilhouetteSettings, render_silhouette
 from ..rig import PhoneGeometry, Rig, load_rig, rig_from_json
+from ..settings import from_dict, to_dict
 from ._overlay import ViewLayers, _finite, crop_box, draw_layers
 
 __all__ = [
@@ -72,6 +75,7 @@ class Fits:
     notes: list[str] = field(default_factory=list)
     _rigs: dict[str, Rig | None] = field(default_factory=dict, repr=False)
     _scales: dict[str, float] = field(default_factory=dict, repr=False)
+    _session_meta: dict[str, dict] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.arrays.get("frame", ()))
@@ -85,6 +89,44 @@ class Fits:
     def quality(self) -> dict:
         """The acceptance thresholds the labelling used (``settings.quality`` of the metadata)."""
         return dict(self.meta.get("settings", {}).get("quality", {}))
+
+    def segmented(self, session: str) -> bool | None:
+        """Whether autolabel segmented a session's masks (its ``masks`` metadata: ``"segmented"`` or ``"given"``).
+
+        None where the dataset does not say (written before 2026-12-24).
+        """
+        source = self._entry(session, "masks")
+        return None if source is None else source == "segmented"
+
+    def quality_for(self, session: str) -> dict:
+        """Return the thresholds applied to a session's frames: :attr:`quality`, stricter where it was segmented.
+
+        As :meth:`autolabel.quality.QualitySettings.for_masks`; :attr:`quality` where :meth:`segmented` is
+        not True or the stored thresholds are not this version's.
+        """
+        if not self.segmented(session):
+            return self.quality
+        try:
+            return to_dict(from_dict(QualitySettings, self.quality).for_masks(segmented=True))
+        except SettingsError:
+            return self.quality
+
+    def _meta_of(self, session: str) -> dict:
+        """Return the metadata of a session's first part file (:func:`autolabel.datasets.metadata`); {} if none."""
+        if session not in self._session_meta:
+            try:
+                self._session_meta[session] = metadata(self.path, session=session)
+            except DatasetError:
+                self._session_meta[session] = {}
+        return self._session_meta[session]
+
+    def _entry(self, session: str, key: str):
+        """Return a per-session metadata entry (``{session: value}``, by the part files' writer), or None."""
+        entries = self._meta_of(session).get(key, {})
+        if not isinstance(entries, dict):
+            return None
+        # Keyed by session id: the part's own session is its only entry.
+        return entries.get(session, next(iter(entries.values())) if len(entries) == 1 else None)
 
     @property
     def silhouette_settings(self) -> SilhouetteSettings:
@@ -112,11 +154,7 @@ class Fits:
         return self._rigs[session]
 
     def _find_rig(self, session: str) -> Rig | None:
-        entry = None
-        try:
-            entry = metadata(self.path, session=session).get("rig")
-        except DatasetError:
-            pass
+        entry = self._meta_of(session).get("rig")
         if isinstance(entry, dict) and session in entry and "views" not in entry:
             entry = entry[session]
         if entry is None:
@@ -140,13 +178,7 @@ class Fits:
         The session's ``finger_scale`` metadata, else the settings' fixed scale, else 1.
         """
         if session not in self._scales:
-            entry = None
-            try:
-                # Keyed by session id: the part's own session is its only entry.
-                scales = metadata(self.path, session=session).get("finger_scale", {})
-                entry = scales.get(session, next(iter(scales.values())) if len(scales) == 1 else None)
-            except DatasetError:
-                pass
+            entry = self._entry(session, "finger_scale")
             fixed = self.meta.get("settings", {}).get("finger_scale", {}).get("scale", 1.0)
             self._scales[session] = float(entry["scale"]) if isinstance(entry, dict) else float(fixed)
         return self._scales[session]

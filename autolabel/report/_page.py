@@ -61,10 +61,11 @@ def _median(values: np.ndarray) -> str:
     return _fmt(np.median(finite) if len(finite) else np.nan)
 
 
-def _summary_table(arrays: Mapping[str, np.ndarray], sessions: Sequence[str]) -> str:
-    """Tabulate each session's row counts and median quality figures of its fitted rows."""
-    head = ("<tr><th>session</th><th>rows</th><th>fitted</th><th>accepted</th><th>median IoU rear/top</th>"
-            "<th>median tip err rear/top (px)</th><th>median loss</th><th>median steps</th></tr>")
+def _summary_table(arrays: Mapping[str, np.ndarray], sessions: Sequence[str], min_iou: Mapping[str, object]) -> str:
+    """Tabulate each session's row counts, the IoU threshold applied and median quality figures of its fitted rows."""
+    head = ("<tr><th>session</th><th>min IoU</th><th>rows</th><th>fitted</th><th>accepted</th>"
+            "<th>median IoU rear/top</th><th>median tip err rear/top (px)</th><th>median loss</th>"
+            "<th>median steps</th></tr>")
     body = []
     fitted_all = fitted_rows(arrays)
     for s in sessions:
@@ -72,7 +73,7 @@ def _summary_table(arrays: Mapping[str, np.ndarray], sessions: Sequence[str]) ->
         f = m & fitted_all
         med = {name: _median(arrays[name][f]) for name in QUALITY_FIGURES}
         body.append(
-            f"<tr><td>{html.escape(s)}</td><td>{int(m.sum())}</td><td>{int(f.sum())}</td>"
+            f"<tr><td>{html.escape(s)}</td><td>{min_iou[s]}</td><td>{int(m.sum())}</td><td>{int(f.sum())}</td>"
             f"<td>{int((m & arrays['accepted']).sum())}</td><td>{med['iou_rear']} / {med['iou_top']}</td>"
             f"<td>{med['tip_error_2d_rear']} / {med['tip_error_2d_top']}</td><td>{med['loss']}</td>"
             f"<td>{med['steps']}</td></tr>"
@@ -183,9 +184,13 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
     plots = []
     for s in fits.sessions:
         file = f"timeline_{safe_name(s)}.png"
-        plot_timeline(a, s, fits.quality).savefig(out / file, dpi=_DPI)
+        plot_timeline(a, s, fits.quality_for(s)).savefig(out / file, dpi=_DPI)
         plots.append((f"session {s} over time", file))
-    plot_histograms(a, fits.quality, max_steps).savefig(out / "histograms.png", dpi=_DPI)
+    # The histograms share one threshold line: the sessions' own where they all had the same.
+    applied = {s: fits.quality_for(s) for s in fits.sessions}
+    same = len({repr(sorted(q.items())) for q in applied.values()}) == 1
+    hist = plot_histograms(a, next(iter(applied.values())) if same else fits.quality, max_steps)
+    hist.savefig(out / "histograms.png", dpi=_DPI)
     plots.append(("quality figures", "histograms.png"))
     plot_trajectory(a, fits.phone).savefig(out / "trajectory.png", dpi=_DPI)
     plots.append(("tip trajectory", "trajectory.png"))
@@ -200,7 +205,7 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
         f"segmented), 2D tip error ≤ {q.get('max_tip_error_px', '?')} px, "
         f"jump ≤ {q.get('max_jump_mm', '?')} mm/frame at 30 fps. "
         f"Version {html.escape(str(fits.meta.get('version', '?')))}.</p>",
-        _summary_table(a, fits.sessions),
+        _summary_table(a, fits.sessions, {s: applied[s].get("min_iou", "?") for s in fits.sessions}),
         _legend(zoom),
     ]
     scales = {s: fits.finger_scale(s) for s in fits.sessions}
