@@ -59,7 +59,7 @@ def cmd_label(args) -> int:
     from .errors import SettingsError
     from .label import label_sessions
     from .meshes import load_mesh
-    from .segment import load_segmenter
+    from .segment import BackgroundSkinSegmenter, load_segmenter
 
     if not args.print_config and not (args.sessions and args.out):
         args.parser.error("the following arguments are required: sessions, --out")  # exits with status 2
@@ -72,7 +72,8 @@ def cmd_label(args) -> int:
         if args.tip_vertex is None:
             raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
-    segmenter = load_segmenter(args.segmenter, refine_px=args.refine_px) if args.segmenter else None
+    segmenter = (load_segmenter(args.segmenter, refine_px=args.refine_px) if args.segmenter
+                 else BackgroundSkinSegmenter(refine_px=args.refine_px))
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
         resume=args.resume, segmenter=segmenter, progress=not args.quiet, run=run,
@@ -147,8 +148,8 @@ def cmd_segment_apply(args) -> int:
 
 def _add_refine_px(parser) -> None:
     parser.add_argument("--refine-px", type=int, default=3, metavar="PX",
-                        help="how far the model's mask outlines may move onto the view's edges "
-                             "(autolabel.segment.refine_boundary; 0: off; default 3)")
+                        help="how far a model's mask outlines may move onto the view's edges, or the built-in "
+                             "segmenter's grow (autolabel.segment.refine_boundary; 0: off; default 3)")
 
 
 def cmd_segment_self_train(args) -> int:

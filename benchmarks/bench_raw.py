@@ -225,6 +225,21 @@ masks refined as the network's (:func:`~autolabel.segment.refine_boundary`, 3 px
 on seed 13's flat sessions 0.96 → 0.98, flat-noisy 0.94 → 0.95–0.97, accepted 429 → 449, 402
 → 404, 422 → 432 (seeds 13, 12, 0), median 0.59 → 0.49 mm (seed 13), but **2, 7 and 1 labels
 > 5 mm**, all in flat-noisy sessions.
+The cause (2026-12-24): GrabCut, free to shrink the outline, cuts the finger's shaded rim at a
+tip that points toward the rear camera (flat-noisy index sessions, the second half); the
+rear tip's chord direction (:func:`~autolabel.tips.chord_axis`, from 5–6 chords there) then
+tilts 15–30°, the vertex correction moves the rear 2D tip 7–10 px inside the mask, both views
+agree on that point (ray gap 0.2–0.6 mm), and the fit follows it. Taken since: the built-in
+masks may only grow (``BackgroundSkinSegmenter.refine_px`` 3, :func:`~autolabel.segment.refine_boundary`
+``grow_only``). 2D tips against the true ones, seeds 0, 12 and 13 (flat, flat-noisy and desk
+sessions, 1,632 finger frames): rear tips more than 5 px off 11 → 26 refined freely, 11 → 13
+grown only (flat-noisy), mean mask IoU flat 0.956 / 0.971 → 0.979 / 0.983 (rear / top),
+flat-noisy 0.940 / 0.941 → 0.966 / 0.953, desk 0.816 / 0.688 → 0.828 / 0.693. Labelled again
+(all 16 sessions a seed): accepted 429 → 430, 402 → 390 and 422 → 423 (seeds 13, 12, 0),
+median 0.59 → 0.51, 0.59 → 0.55 and 0.61 → 0.47 mm, p95 1.56 → 1.70, 1.68 → 1.59 and 1.27 →
+1.39 mm, **0 labels > 5 mm** and 0 no-finger frames accepted on each; seed 12 lost 12 desk
+index frames, whose rear masks grew onto the wood (the fit's IoU with them 0.68–0.72 < 0.72,
+and their neighbours unconfirmed).
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """

@@ -317,7 +317,7 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
     import jax
 
     from autolabel import cli, label
-    from autolabel.segment import NetworkSegmenter, NetworkSettings, UNet, save_segmenter
+    from autolabel.segment import BackgroundSkinSegmenter, NetworkSegmenter, NetworkSettings, UNet, save_segmenter
 
     net = UNet(5, (4, 8), key=jax.random.PRNGKey(0))
     path = save_segmenter(NetworkSegmenter(net, NetworkSettings(32, (4, 8)), ("rear", "top")), tmp_path / "m.npz")
@@ -337,8 +337,12 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--segmenter", str(path),
                      "--refine-px", "0", "--quiet"]) == 0
     assert seen["segmenter"].refine_px == 0
+    # Without a model, the built-in segmenter, whose outlines grow by --refine-px.
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]) == 0
-    assert seen["segmenter"] is None
+    assert seen["segmenter"] == BackgroundSkinSegmenter()
+    assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--refine-px", "0",
+                     "--quiet"]) == 0
+    assert seen["segmenter"] == BackgroundSkinSegmenter(refine_px=0)
 
 
 def test_label_passes_the_touch_and_finger_scale_settings(session, tmp_path, monkeypatch, capsys):

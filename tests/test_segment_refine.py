@@ -9,12 +9,21 @@ masks are the true ones degraded as a segmenter that sees a downsized view degra
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
 
 from autolabel import synth
-from autolabel.segment import NetworkSegmenter, NetworkSettings, UNet, mask_iou, refine_boundary
+from autolabel.segment import (
+    BackgroundSkinSegmenter,
+    NetworkSegmenter,
+    NetworkSettings,
+    UNet,
+    mask_iou,
+    refine_boundary,
+)
 from autolabel.session import MaskSource, open_session
 
 
@@ -67,6 +76,37 @@ def test_refine_changes_only_the_band():
     outer = cv2.dilate(prior.astype(np.uint8), disk).astype(bool)
     assert refined[inner].all() and not refined[~outer].any()
     assert np.sum(refined ^ truth) < np.sum(prior ^ truth)
+
+
+def test_grow_only_adds_the_missed_rim_and_removes_nothing():
+    image, truth = _capsule_scene(seed=4)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    shrunk = cv2.erode(truth.astype(np.uint8), disk).astype(bool)  # a prior that misses a 2 px rim
+    grown = refine_boundary(image, shrunk, radius=3, grow_only=True)
+    assert grown[shrunk].all()
+    assert np.sum(grown ^ truth) < 0.4 * np.sum(shrunk ^ truth), (np.sum(shrunk ^ truth), np.sum(grown ^ truth))
+    wide = cv2.dilate(truth.astype(np.uint8), disk).astype(bool)  # one that overreaches: free refinement trims it
+    assert np.sum(refine_boundary(image, wide, radius=3) ^ truth) < 0.5 * np.sum(wide ^ truth)
+    np.testing.assert_array_equal(refine_boundary(image, wide, radius=3, grow_only=True), wide)
+
+
+def test_builtin_segmenter_grows_onto_the_noisy_finger_rim(tmp_path):
+    """Sensor noise widens the background's spread, and the built-in score misses the shaded rim."""
+    noisy = dataclasses.replace(synth.SCENES["flat"], noise_sigma=6.0, jpeg_quality=85)  # bench_raw's flat-noisy
+    truth = synth.make_raw_session(tmp_path / "noisy", "left", "index", "tap", 12, noisy, seed=5)
+    session = open_session(truth.path)
+    got = {px: MaskSource(session, BackgroundSkinSegmenter(refine_px=px)).read(truth.stems).masks for px in (0, 3)}
+    ious = {px: [] for px in got}
+    for k, stem in enumerate(truth.stems):
+        for j, view in enumerate(("rear", "top")):
+            true = truth.full_mask[k, j]
+            if truth.no_finger[k] or not true.any():
+                continue
+            assert got[3][view][stem][got[0][view][stem]].all()  # grown only
+            for px in got:
+                ious[px].append(mask_iou(got[px][view][stem], true))
+    before, after = np.mean(ious[0]), np.mean(ious[3])
+    assert after > before + 0.01 and after > 0.95, (before, after)
 
 
 def test_refine_is_deterministic_whatever_ran_before():

@@ -71,7 +71,9 @@ def test_self_train_round(labelled, tmp_path):
 def test_a_round_from_a_model_fine_tunes_it_beside_the_true_masks(labelled, tmp_path):
     truth, out = labelled
     masks = pseudo_masks(out)  # stand-ins for true masks: the round must count and train on them
-    small = TrainSettings(network=NetworkSettings(64, (8, 16)), steps=40, batch=8, warmup_steps=5, holdout=0)
+    # Trained long enough that its masks give labels to learn from (at 40 steps, on 20 pseudo-masks,
+    # the views' tips did not meet on any frame).
+    small = TrainSettings(network=NetworkSettings(64, (8, 16)), steps=60, batch=8, warmup_steps=5, holdout=0)
     start, _ = train_segmenter(masks, small, seed=0)
     tune = dataclasses.replace(SelfTrainSettings().tune, steps=2, batch=4)
     model, rounds = self_train([truth.path], tmp_path / "work", start, SelfTrainSettings(tune=tune), masks=masks)

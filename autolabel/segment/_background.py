@@ -12,6 +12,7 @@ import numpy as np
 from ..conventions import MIN_FINGER_AREA_PX
 from ..errors import MaskError
 from ._masks import MaskWarning, _components
+from ._refine import refine_boundary
 
 __all__ = [
     "BackgroundModel", "BackgroundSkinSegmenter", "choose_background_frames", "clean_mask", "fill_holes",
@@ -266,7 +267,8 @@ class BackgroundSkinSegmenter:
     ``skin_floor + (1 - skin_floor) · skin_likelihood`` — a change of non-skin colour must
     be ``1 / skin_floor`` times larger to count — and thresholded with :func:`hysteresis`
     (``threshold``, grown down to ``grow_threshold``); then :func:`clean_mask` (open, close,
-    one region tracked from frame to frame, holes filled).
+    one region tracked from frame to frame, holes filled); then the outline may grow by up
+    to ``refine_px`` onto the image's own edge (:func:`refine_boundary`, ``grow_only``).
 
     Calling it fits the background of each call's views from
     :func:`choose_background_frames`, unless :meth:`fit` was given the frames (or
@@ -287,6 +289,14 @@ class BackgroundSkinSegmenter:
     skin_mean_crcb, skin_sd_crcb, skin_floor : the skin prior (:func:`skin_likelihood`).
     open_px, close_px, min_area_px : :func:`clean_mask` settings (px).
     max_background_frames : at most this many frames are used to fit a background.
+    refine_px : how far the outline may grow (px; 0: not refined). The score misses the
+        finger's shaded rim where noise widens the background's spread; on ``bench_raw``'s
+        sessions (seeds 0, 12, 13) refining lifts the mean mask IoU of flat views 0.956 /
+        0.971 → 0.979 / 0.983 (rear / top) and of flat-noisy ones 0.940 / 0.941 → 0.966 /
+        0.953. Only growing: GrabCut, free to shrink the outline too, cuts the shaded rim at a
+        tip that points toward the rear camera; that skews the tip's direction, the vertex
+        correction then moves the 2D tip 7–10 px inside, both views agree on the wrong
+        point, and 2–7 labels a seed 5–7 mm off were accepted (flat-noisy sessions).
     backgrounds : fitted models by view (``None``: fit on each call).
 
     Examples
@@ -308,6 +318,7 @@ class BackgroundSkinSegmenter:
     close_px: int = 7
     min_area_px: int = MIN_FINGER_AREA_PX
     max_background_frames: int = 16
+    refine_px: int = 3
     backgrounds: Mapping[str, BackgroundModel] | None = field(default=None, compare=False, repr=False)
 
     def fit(self, views: np.ndarray, view: str, frames: Sequence[int] | None = None,
@@ -355,5 +366,6 @@ class BackgroundSkinSegmenter:
         for i, frame in enumerate(views):
             raw = hysteresis(self.score(frame, model), self.threshold, self.grow_threshold)
             masks[i] = clean_mask(raw, self.open_px, self.close_px, self.min_area_px, prior)
+            masks[i] = refine_boundary(frame, masks[i], self.refine_px, grow_only=True)
             prior = mask_centroid(masks[i]) or prior
         return masks

@@ -30,7 +30,9 @@ __all__ = ["refine_boundary"]
 _SEED = 0x5EED
 
 
-def refine_boundary(image: np.ndarray, mask: np.ndarray, radius: int = 3, iterations: int = 2) -> np.ndarray:
+def refine_boundary(
+    image: np.ndarray, mask: np.ndarray, radius: int = 3, iterations: int = 2, grow_only: bool = False,
+) -> np.ndarray:
     """Move a mask's boundary, by at most ``radius`` px, onto the image's own edge.
 
     Parameters
@@ -43,6 +45,9 @@ def refine_boundary(image: np.ndarray, mask: np.ndarray, radius: int = 3, iterat
         it (top view 14.3 → 6.9 ms), but labelling seed 12's sessions (learned) with it
         accepted a label 6.2 mm off (flat-noisy left index; 404 accepted against 403, none off
         before) and seed 13's 344 against 347: not the default.
+    grow_only : only add pixels (the union of ``mask`` and GrabCut's result), for a prior that
+        misses the rim but does not overreach
+        (:class:`~autolabel.segment.BackgroundSkinSegmenter`).
 
     Returns
     -------
@@ -75,4 +80,4 @@ def refine_boundary(image: np.ndarray, mask: np.ndarray, radius: int = 3, iterat
     cv2.grabCut(bgr, labels, (0, 0, 0, 0), np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
     out = mask.copy()
     out[crop] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
-    return out
+    return out | mask if grow_only else out
