@@ -234,12 +234,15 @@ masks may only grow (``BackgroundSkinSegmenter.refine_px`` 3, :func:`~autolabel.
 ``grow_only``). 2D tips against the true ones, seeds 0, 12 and 13 (flat, flat-noisy and desk
 sessions, 1,632 finger frames): rear tips more than 5 px off 11 → 26 refined freely, 11 → 13
 grown only (flat-noisy), mean mask IoU flat 0.956 / 0.971 → 0.979 / 0.983 (rear / top),
-flat-noisy 0.940 / 0.941 → 0.966 / 0.953, desk 0.816 / 0.688 → 0.828 / 0.693. Labelled again
-(all 16 sessions a seed): accepted 429 → 430, 402 → 390 and 422 → 423 (seeds 13, 12, 0),
-median 0.59 → 0.51, 0.59 → 0.55 and 0.61 → 0.47 mm, p95 1.56 → 1.70, 1.68 → 1.59 and 1.27 →
-1.39 mm, **0 labels > 5 mm** and 0 no-finger frames accepted on each; seed 12 lost 12 desk
-index frames, whose rear masks grew onto the wood (the fit's IoU with them 0.68–0.72 < 0.72,
-and their neighbours unconfirmed).
+flat-noisy 0.940 / 0.941 → 0.966 / 0.953, desk 0.816 / 0.688 → 0.828 / 0.693; with one
+GrabCut iteration instead of two, the same within 0.002. Labelled again with one (all 16
+sessions a seed): accepted 429 → 431, 402 → 401 and 422 → 421 (seeds 13, 12, 0), median
+0.59 → 0.50, 0.59 → 0.51 and 0.61 → 0.46 mm, p95 1.56 → 1.69, 1.68 → 1.53 and 1.27 → 1.40 mm;
+on seed 11, used for none of this: 379 → 389, 0.60 → 0.58, 1.49 → 1.52; **0 labels > 5 mm**
+and 0 no-finger frames accepted on each (the worst accepted: 4.4 mm). With two iterations,
+seed 12 had lost 12 desk index frames whose rear masks grew onto the wood (390 accepted).
+Its cost, seed 13's sessions in one process (``jobs=1``), alternating twice: 9.58 and 9.82
+frames/s before, 8.84 and 8.57 after; the masks stage 8.8, 8.4 → 21.0, 20.8 ms a frame.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """

@@ -293,10 +293,12 @@ class BackgroundSkinSegmenter:
         finger's shaded rim where noise widens the background's spread; on ``bench_raw``'s
         sessions (seeds 0, 12, 13) refining lifts the mean mask IoU of flat views 0.956 /
         0.971 → 0.979 / 0.983 (rear / top) and of flat-noisy ones 0.940 / 0.941 → 0.966 /
-        0.953. Only growing: GrabCut, free to shrink the outline too, cuts the shaded rim at a
-        tip that points toward the rear camera; that skews the tip's direction, the vertex
-        correction then moves the 2D tip 7–10 px inside, both views agree on the wrong
-        point, and 2–7 labels a seed 5–7 mm off were accepted (flat-noisy sessions).
+        0.953, and the labels' median 0.59–0.61 → 0.46–0.51 mm. Only growing: GrabCut, free
+        to shrink the outline too, cuts the shaded rim at a tip that points toward the rear
+        camera; that skews the tip's direction, the vertex correction then moves the 2D tip
+        7–10 px inside, both views agree on the wrong point, and 2–7 labels a seed 5–7 mm off
+        were accepted (flat-noisy sessions). It costs 12 ms a frame (the masks stage 8.6 →
+        20.9 ms; 0.87–0.92× the frames/s of seed 13's sessions, labelled in one process).
     backgrounds : fitted models by view (``None``: fit on each call).
 
     Examples
@@ -366,6 +368,7 @@ class BackgroundSkinSegmenter:
         for i, frame in enumerate(views):
             raw = hysteresis(self.score(frame, model), self.threshold, self.grow_threshold)
             masks[i] = clean_mask(raw, self.open_px, self.close_px, self.min_area_px, prior)
-            masks[i] = refine_boundary(frame, masks[i], self.refine_px, grow_only=True)
+            # One GrabCut iteration: growing only, a second changed the mean IoU by < 0.002 (bench_raw).
+            masks[i] = refine_boundary(frame, masks[i], self.refine_px, iterations=1, grow_only=True)
             prior = mask_centroid(masks[i]) or prior
         return masks
