@@ -41,6 +41,7 @@ from .meshes import Mesh, MeshArrays, builtin
 from .quality import QualitySettings, touch_reasons
 from .rasterizer import Pose
 from .scale import FingerScaleSettings, estimate_scale
+from .segment import describe_segmenter
 from .session import MaskSource, Session, open_session
 from .smooth import SmoothSettings, smooth_rotations
 from .targets import FramePrep, frame_targets, prepare_frame
@@ -454,7 +455,14 @@ def label_sessions(
              for s in opened}
     writer = DatasetWriter(out, metadata, resume=resume, sessions=infos, session_root=session_root)
     sids = tuple(ids[s.path] for s in opened)
-    job = LabelJob(tuple(opened), sids, meshes, settings, segmenter, run.lanes, _known_scales(sids, writer, settings))
+    made_by = describe_segmenter(segmenter)
+    try:
+        _check_segmenter(opened, sids, writer, made_by)
+        scales_known = _known_scales(sids, writer, settings)
+    except BaseException:
+        writer.close()  # releases its locks: a resume with the right arguments may follow
+        raise
+    job = LabelJob(tuple(opened), sids, meshes, settings, segmenter, run.lanes, scales_known)
     accepted = frames = 0
     scales: dict[str, dict] = {}
     touched: list[dict] = []
@@ -472,7 +480,7 @@ def label_sessions(
                 times.add(result.stage_seconds)
                 scales[sid] = dict(result.finger_scale)
                 with times("write"):
-                    _write_chunk(writer, s, sid, result)
+                    _write_chunk(writer, s, sid, result, made_by)
                 frames += len(result.rows)
                 accepted += sum(bool(r["accepted"]) for r in result.rows)
                 touched += [r for r in result.rows if np.isfinite(r["touch_error_mm"])]
@@ -531,7 +539,30 @@ def _known_scales(sids: Sequence[str], writer: DatasetWriter, settings: LabelSet
     return known
 
 
-def _write_chunk(writer: DatasetWriter, session: Session, sid: str, result: ChunkResult) -> None:
+def _check_segmenter(opened: Sequence[Session], sids: Sequence[str], writer: DatasetWriter,
+                     made_by: Mapping[str, Any]) -> None:
+    """Refuse to resume a segmented session with another segmenter than its written chunks' (``SettingsError``).
+
+    Its masks, and so its labels, would then come from two segmenters. Chunks written before the
+    dataset recorded its segmenter (2026-12-24) are not checked.
+    """
+    started = {name for name, _ in writer.done_chunks()}
+    for session, sid in zip(opened, sids, strict=True):
+        if session.has_masks or sid not in started:
+            continue
+        stored = metadata(writer.root, session=sid).get("segmenter", {}).get(sid)
+        if stored is not None and stored != dict(made_by):
+            keys = (["kind"] if stored.get("kind") != made_by.get("kind")
+                    else sorted(k for k in {*stored, *made_by} if stored.get(k) != made_by.get(k)))
+            raise SettingsError(
+                f"{writer.root}: session {session.name} was segmented by {stored.get('kind', '?')} "
+                f"({', '.join(f'{k} {stored.get(k)!r}' for k in keys)}); this run's segmenter has "
+                f"{', '.join(f'{k} {made_by.get(k)!r}' for k in keys)}. Resume with the same --segmenter and "
+                "--refine-px, or label into a new dataset")
+
+
+def _write_chunk(writer: DatasetWriter, session: Session, sid: str, result: ChunkResult,
+                 made_by: Mapping[str, Any]) -> None:
     """Write a chunk's refined masks, then its part file (the one writer of the dataset)."""
     for row in result.rows:
         masks = result.refined.get(row["frame"])
@@ -541,7 +572,8 @@ def _write_chunk(writer: DatasetWriter, session: Session, sid: str, result: Chun
     writer.write_chunk(sid, result.chunk, result.rows, metadata={
         "rig": {sid: session.rig.to_json()}, "finger_scale": {sid: dict(result.finger_scale)},
         # Which IoU and evidence thresholds applied (QualitySettings.for_masks), for the report.
-        "masks": {sid: "given" if session.has_masks else "segmented"}})
+        "masks": {sid: "given" if session.has_masks else "segmented"},
+        **({} if session.has_masks else {"segmenter": {sid: dict(made_by)}})})
 
 
 @dataclass

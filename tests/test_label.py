@@ -24,11 +24,12 @@ import autolabel
 from autolabel import synth
 from autolabel.conventions import VIEWS
 from autolabel.datasets import DatasetError, load, metadata, read_table
-from autolabel.errors import RigError, SessionError
+from autolabel.errors import RigError, SessionError, SettingsError
 from autolabel.label import LabelSettings, label_sessions
 from autolabel.meshes import builtin
 from autolabel.preprocess import roi_is_mirrored, view_homography
 from autolabel.report import load_fits
+from autolabel.segment import BackgroundSkinSegmenter, describe_segmenter
 from autolabel.session import open_session
 
 pytestmark = pytest.mark.slow  # labels or fits whole sessions
@@ -338,6 +339,16 @@ def test_session_without_masks_uses_the_builtin_segmenter(tmp_path):
     assert acc[present].sum() >= n - 1, list(d["reason"])
     err = np.linalg.norm(d["tip"][acc] - truth.tip[idx[acc]], axis=1)
     assert np.median(err) < 1.0, err
+
+    # The dataset records what segmented it; a resume that would segment its frames otherwise is
+    # refused, naming what differs (its chunks would mix two segmenters' masks).
+    sid = str(d["session_id"][0])
+    assert metadata(out, session=sid)["segmenter"] == {sid: describe_segmenter(None)}
+    assert describe_segmenter(None)["kind"] == "built-in" and describe_segmenter(None)["refine_px"] == 3
+    with pytest.raises(SettingsError, match=r"refine_px 3.*refine_px 0"):
+        label_sessions([truth.path], out, SETTINGS, resume=True, segmenter=BackgroundSkinSegmenter(refine_px=0),
+                       progress=False)
+    label_sessions([truth.path], out, SETTINGS, resume=True, segmenter=BackgroundSkinSegmenter(), progress=False)
 
     # Its masks are autolabel's own, so they are held to min_iou_segmented; masks a session
     # brings are not (the same frames, with their masks, pass an impossible one).

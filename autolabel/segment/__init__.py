@@ -29,7 +29,8 @@ snapped to the image).
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import dataclasses
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -49,6 +50,7 @@ from ._network import (
     load_segmenter,
     read_model_header,
     save_segmenter,
+    weights_sha256,
     write_session_masks,
 )
 from ._refine import refine_boundary
@@ -67,9 +69,10 @@ from ._train import (
 __all__ = [
     "MASKS_DIR", "MASKS_NPZ", "MODEL_FORMAT", "AugmentSettings", "BackgroundModel", "BackgroundSkinSegmenter",
     "MaskQuality", "MaskWarning", "NetworkSegmenter", "NetworkSettings", "Sample", "Segmenter", "TrainReport",
-    "TrainSettings", "UNet", "augment", "check_mask", "choose_background_frames", "fit_background", "is_no_finger",
-    "load_masks", "load_samples", "load_segmenter", "mask_iou", "read_model_header", "refine_boundary", "run_segmenter",
-    "save_segmenter", "segmentation_loss", "skin_likelihood", "train_segmenter", "write_session_masks",
+    "TrainSettings", "UNet", "augment", "check_mask", "choose_background_frames", "describe_segmenter",
+    "fit_background", "is_no_finger", "load_masks", "load_samples", "load_segmenter", "mask_iou",
+    "read_model_header", "refine_boundary", "run_segmenter", "save_segmenter", "segmentation_loss",
+    "skin_likelihood", "train_segmenter", "write_session_masks",
 ]
 
 
@@ -121,3 +124,23 @@ def run_segmenter(segmenter: Segmenter, views: np.ndarray, view: str) -> np.ndar
         raise ValueError(f"segmenter {segmenter!r} returned masks of shape {masks.shape} for "
                          f"views {views.shape}; expected {views.shape[:3]}")
     return masks.astype(bool, copy=False)
+
+
+def describe_segmenter(segmenter: Segmenter | None) -> dict[str, Any]:
+    """Say what makes a session's masks, as JSON types: what a dataset records, and a resume compares.
+
+    ``None`` is the default :class:`BackgroundSkinSegmenter`. The built-in segmenter is its
+    settings (``{"kind": "built-in", ...}``, without the fitted backgrounds), a
+    :class:`NetworkSegmenter` its weights' SHA-256 and ``refine_px`` (``{"kind": "model",
+    ...}``), any other callable its type (``{"kind": "custom", "type": ...}``).
+    """
+    from ..settings import to_dict
+
+    segmenter = BackgroundSkinSegmenter() if segmenter is None else segmenter
+    if isinstance(segmenter, BackgroundSkinSegmenter):
+        fields = [f.name for f in dataclasses.fields(segmenter) if f.compare]
+        return {"kind": "built-in", **{name: to_dict(getattr(segmenter, name)) for name in fields}}
+    if isinstance(segmenter, NetworkSegmenter):
+        return {"kind": "model", "weights_sha256": weights_sha256(segmenter.net), "refine_px": segmenter.refine_px}
+    kind = type(segmenter)
+    return {"kind": "custom", "type": f"{kind.__module__}.{kind.__qualname__}"}
