@@ -457,8 +457,9 @@ def label_sessions(
     sids = tuple(ids[s.path] for s in opened)
     made_by = describe_segmenter(segmenter)
     try:
-        _check_segmenter(opened, sids, writer, made_by)
-        scales_known = _known_scales(sids, writer, settings)
+        stored = _resumed_metadata(sids, writer)
+        _check_segmenter(opened, sids, stored, made_by, writer.root)
+        scales_known = _known_scales(sids, stored, settings)
     except BaseException:
         writer.close()  # releases its locks: a resume with the right arguments may follow
         raise
@@ -521,42 +522,45 @@ def _open_sessions(sessions: Sequence, hand, digit, progress: bool,
     return opened
 
 
-def _known_scales(sids: Sequence[str], writer: DatasetWriter, settings: LabelSettings) -> dict[int, dict[str, Any]]:
+def _resumed_metadata(sids: Sequence[str], writer: DatasetWriter) -> dict[str, dict[str, Any]]:
+    """Return the stored metadata of each session that has finished chunks (its first part file's), by id."""
+    started = {name for name, _ in writer.done_chunks()}
+    return {sid: metadata(writer.root, session=sid) for sid in sids if sid in started}
+
+
+def _known_scales(sids: Sequence[str], stored: Mapping[str, Mapping[str, Any]],
+                  settings: LabelSettings) -> dict[int, dict[str, Any]]:
     """Return the finger scales known before labelling: fixed, or those of a resumed session's finished chunks.
 
-    The sessions left out have theirs estimated (:class:`ChunkLabeller`).
+    ``stored``: :func:`_resumed_metadata`. The sessions left out have theirs estimated (:class:`ChunkLabeller`).
     """
     fs = settings.finger_scale
     if not fs.estimate:
         return {i: {"scale": fs.scale, "estimated": False} for i in range(len(sids))}
-    started = {name for name, _ in writer.done_chunks()}
     known = {}
     for i, sid in enumerate(sids):
-        if sid in started:
-            stored = metadata(writer.root, session=sid).get("finger_scale", {}).get(sid)
-            if stored is not None:
-                known[i] = stored
+        scale = stored.get(sid, {}).get("finger_scale", {}).get(sid)
+        if scale is not None:
+            known[i] = scale
     return known
 
 
-def _check_segmenter(opened: Sequence[Session], sids: Sequence[str], writer: DatasetWriter,
-                     made_by: Mapping[str, Any]) -> None:
+def _check_segmenter(opened: Sequence[Session], sids: Sequence[str], stored: Mapping[str, Mapping[str, Any]],
+                     made_by: Mapping[str, Any], root: Path) -> None:
     """Refuse to resume a segmented session with another segmenter than its written chunks' (``SettingsError``).
 
-    Its masks, and so its labels, would then come from two segmenters. Chunks written before the
-    dataset recorded its segmenter (2026-12-24) are not checked.
+    Its masks, and so its labels, would then come from two segmenters. ``stored``:
+    :func:`_resumed_metadata`. Chunks written before the dataset recorded its segmenter
+    (2026-12-24) are not checked.
     """
-    started = {name for name, _ in writer.done_chunks()}
     for session, sid in zip(opened, sids, strict=True):
-        if session.has_masks or sid not in started:
-            continue
-        stored = metadata(writer.root, session=sid).get("segmenter", {}).get(sid)
-        if stored is not None and stored != dict(made_by):
-            keys = (["kind"] if stored.get("kind") != made_by.get("kind")
-                    else sorted(k for k in {*stored, *made_by} if stored.get(k) != made_by.get(k)))
+        before = None if session.has_masks else stored.get(sid, {}).get("segmenter", {}).get(sid)
+        if before is not None and before != dict(made_by):
+            keys = (["kind"] if before.get("kind") != made_by.get("kind")
+                    else sorted(k for k in {*before, *made_by} if before.get(k) != made_by.get(k)))
             raise SettingsError(
-                f"{writer.root}: session {session.name} was segmented by {stored.get('kind', '?')} "
-                f"({', '.join(f'{k} {stored.get(k)!r}' for k in keys)}); this run's segmenter has "
+                f"{root}: session {session.name} was segmented by {before.get('kind', '?')} "
+                f"({', '.join(f'{k} {before.get(k)!r}' for k in keys)}); this run's segmenter has "
                 f"{', '.join(f'{k} {made_by.get(k)!r}' for k in keys)}. Resume with the same --segmenter and "
                 "--refine-px, or label into a new dataset")
 

@@ -186,10 +186,10 @@ def _body(fits: Fits, out: Path, frames: Sequence | None, worst: int, zoom: bool
         file = f"timeline_{safe_name(s)}.png"
         plot_timeline(a, s, fits.quality_for(s)).savefig(out / file, dpi=_DPI)
         plots.append((f"session {s} over time", file))
-    # The histograms share one threshold line: the sessions' own where they all had the same.
+    # The histograms share one threshold line: the sessions' own where their masks all came from one source.
     applied = {s: fits.quality_for(s) for s in fits.sessions}
-    same = len({repr(sorted(q.items())) for q in applied.values()}) == 1
-    hist = plot_histograms(a, next(iter(applied.values())) if same else fits.quality, max_steps)
+    one_source = len({fits.segmented(s) is True for s in fits.sessions}) == 1
+    hist = plot_histograms(a, applied[fits.sessions[0]] if one_source else fits.quality, max_steps)
     hist.savefig(out / "histograms.png", dpi=_DPI)
     plots.append(("quality figures", "histograms.png"))
     plot_trajectory(a, fits.phone).savefig(out / "trajectory.png", dpi=_DPI)

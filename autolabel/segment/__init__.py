@@ -34,6 +34,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..settings import to_dict
 from ._background import (
     BackgroundModel,
     BackgroundSkinSegmenter,
@@ -134,8 +135,6 @@ def describe_segmenter(segmenter: Segmenter | None) -> dict[str, Any]:
     :class:`NetworkSegmenter` its weights' SHA-256 and ``refine_px`` (``{"kind": "model",
     ...}``), any other callable its type (``{"kind": "custom", "type": ...}``).
     """
-    from ..settings import to_dict
-
     segmenter = BackgroundSkinSegmenter() if segmenter is None else segmenter
     if isinstance(segmenter, BackgroundSkinSegmenter):
         fields = [f.name for f in dataclasses.fields(segmenter) if f.compare]
