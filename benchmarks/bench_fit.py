@@ -91,6 +91,12 @@ weight map, matched target, runs of 16 frames):
 
     python benchmarks/bench_fit.py [--frames 30] [--quick] [--variants base,gn,...]
 
+With each tile's faces chosen by a bisected distance threshold instead of ``jax.lax.top_k``
+(2026-12-25, ``--quick --variants base``, against dd0dd28 alternating twice, a pure-Python
+loop of 10⁷ additions 1.0 s): every row's errors, steps and failures identical to the third
+decimal (pooled tip medians 0.295 / 2.252 mm clean / noisy); the fit 9.50 and 8.73 → 10.13
+and 13.06 frames/s on clean masks, 5.97 and 5.53 → 6.25 and 7.13 on noisy ones.
+
 Runs unchanged on CPU and GPU (timings use ``block_until_ready``).
 """
 

@@ -74,6 +74,13 @@ segmentation add to the scatter, says nothing at this size. In one process inste
 learned segmenter, the two checkouts alternating twice: fit 86.0 and 114.5 → 61.5 and 78.5 ms
 a frame (0.69–0.72×), 7.09 and 5.33 → 8.36 and 6.50 frames/s overall (1.18–1.22×); masks
 (the network) 32–43 ms, tips 14–21.
+
+With each tile's faces chosen by a bisected threshold instead of ``jax.lax.top_k``
+(2026-12-25, an unsteady machine), against dd0dd28 (``--short 64 --long 256 --repeat 3``):
+15.95 → 14.01 frames/s, but single rounds spread over 9.0–30.3 frames/s: no end-to-end
+figure of that day is firm. Labelling a 160-frame session in one process with ``--jobs 1``,
+alternating the checkouts twice, the fit stage took 71.0 and 85.8 → 56.8 and 68.1 ms a frame
+(0.80×; 9.58 and 7.61 → 11.26 and 9.40 frames/s overall; tips 18–26 ms, masks 5–7).
 """
 
 from __future__ import annotations

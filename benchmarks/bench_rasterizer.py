@@ -25,6 +25,14 @@ the silhouette alone 3.20 against 5.26 ms. The fast path's values equal every ti
 (max |ΔA| 0) and the dense reference's to 2.0e-4. (Placing the contour tiles by a scatter
 instead of a gather had given 6.56 against 9.19 ms with ``lax.map``, but made single-frame
 Jacobians slower, and ``autolabel label``'s fit gained 8 % instead of 1.35×.)
+
+Each tile's faces found by bisecting a distance threshold instead of ``jax.lax.top_k``
+(2026-12-25, ``--batch 32``, against dd0dd28, alternating twice on an unsteady machine):
+the silhouette 3.43 and 3.77 → 2.71 and 1.94 ms a frame with ``lax.map``, the Jacobian 7.52
+and 9.46 → 7.27 and 6.52 (4.49 and 4.32 → 4.09 and 3.38, 14.59 and 11.66 → 11.53 and 9.14
+with ``vmap``). Values unchanged: fast vs dense max |ΔA| 1.9e-4 and ‖ΔJ‖/‖J‖ 2.1e-5 before
+and after, fast vs every tile 0. (Taking the faces at the bisected threshold in index order
+without filling the ties at the ``k``-th distance had given 2.8e-4.)
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from autolabel.rasterizer import (
     soft_silhouette_reference,
     window_origin,
 )
-from autolabel.rasterizer._silhouette import tile_overflow
+from autolabel.rasterizer._silhouette import _nearest_faces, tile_overflow
 from autolabel.rig import Rig
 
 from conftest import EYE_MM, TARGET_MM, frame_with_axis, make_spec
@@ -200,6 +200,46 @@ def test_contour_tiles_leave_out_only_tiles_out_of_reach(mesh, camera, poses, na
     assert dense.max() > 0.999 and 0.05 < dense.mean() < 0.6  # in view
     assert np.abs(fast - dense).max() < 1e-4
     assert np.abs(fast - every).max() < 1e-6
+
+
+def test_nearest_faces_are_top_k_within_reach():
+    """The bisected face choice is the set of ``jax.lax.top_k`` (the nearest) within reach.
+
+    Rows crowded (more than ``k`` within reach, so depth order decides), sparse (fewer: all
+    in reach, in index order), empty, with faces behind the camera (``inf``), and with the
+    ``k``-th face 0.25 px from the next: values on a 0.25 px grid, far above the bisection's
+    resolution (span / 4096); and with ties at the ``k``-th distance.
+    """
+    rng = np.random.default_rng(3)
+    k, reach, n_faces = 40, 4.0, 260
+    grid = np.arange(-120, 400) * 0.25  # distinct values, -30 ... 100 px
+    rows = [rng.permutation(grid)[:n_faces] for _ in range(24)]
+    rows += [np.concatenate([np.linspace(-2.0, 3.75, 24), np.arange(n_faces - 24) + 10.0])]  # sparse
+    rows += [np.arange(n_faces) + 50.0]  # nothing in reach
+    behind = rng.permutation(grid)[:n_faces]
+    behind[rng.choice(n_faces, 100, replace=False)] = np.inf
+    rows += [behind]
+    signed = jnp.asarray(np.stack(rows), jnp.float32)
+    idx, near = _nearest_faces(signed, k, reach)
+    neg, top = jax.lax.top_k(-signed, k)
+    assert idx.shape == near.shape == (len(rows), k)
+    crowded = 0
+    for r in range(len(rows)):
+        expected = set(np.asarray(top[r])[np.asarray(-neg[r]) <= reach].tolist())
+        got = np.asarray(idx[r])[np.asarray(near[r])].tolist()
+        assert len(got) == len(set(got)) and set(got) == expected, r
+        crowded += int(np.sum(np.asarray(signed[r]) <= reach) > k)
+    assert crowded >= 20 and not np.asarray(near[-2]).any()
+    assert np.asarray(near[-3]).sum() == 24
+    # Ties at the k-th distance (faces fanned around one vertex): the slots are still filled.
+    tied = np.full(n_faces, 50.0, np.float32)
+    tied[rng.choice(n_faces, 55, replace=False)] = 2.0
+    deep = rng.choice(np.flatnonzero(tied == 50.0), 30, replace=False)
+    tied[deep] = -1.0
+    idx, near = _nearest_faces(jnp.asarray(tied[None]), k, reach)
+    got = np.asarray(idx[0])[np.asarray(near[0])]
+    assert len(set(got.tolist())) == k and set(deep.tolist()) <= set(got.tolist())
+    assert np.all(tied[got] <= 2.0)
 
 
 def test_too_few_contour_tiles_are_reported_and_filled_by_side(mesh, camera, poses):

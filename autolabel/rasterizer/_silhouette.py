@@ -15,10 +15,11 @@ A *window* is an ``S × S`` block of view pixels whose top-left pixel centre sit
 scales with ``S²``, not with the image.
 
 The fast path (:func:`soft_silhouette`) splits the window into ``tile × tile`` tiles and lets
-each tile see only ``faces_per_tile`` faces, ranked by signed distance from the tile centre
-(deepest inside first). A face farther than ``cull_margin`` from every pixel of a tile
-changes ``A`` there by less than ``exp(−cull_tail)`` (< 1e-8 by default), and once one face
-contains a whole tile by more than the margin, ``A = 1`` there whatever the others do. The
+each tile see only the ``faces_per_tile`` faces nearest its centre by signed distance
+(deepest inside first; found by bisecting a distance threshold, not by sorting). A face
+farther than ``cull_margin`` from every pixel of a tile changes ``A`` there by less than
+``exp(−cull_tail)`` (< 1e-8 by default), and once one face contains a whole tile by more
+than the margin, ``A = 1`` there whatever the others do. The
 result then equals the dense reference (:func:`soft_silhouette_reference`) unless an
 unsaturated tile has more than ``faces_per_tile`` faces in reach (:func:`tile_overflow`).
 
@@ -227,9 +228,41 @@ def _tile_selection(tri, valid, settings: SilhouetteSettings):
         tiles = jnp.arange(settings.tiles)
     else:
         tiles = jax.lax.top_k(-jnp.abs(depth), settings.contour_tiles)[1]
-    k = min(settings.faces_per_tile, tri.shape[0])
-    neg, idx = jax.lax.top_k(-signed[tiles], k)
-    return tiles, idx, -neg <= reach, depth < 0
+    idx, near = _nearest_faces(signed[tiles], min(settings.faces_per_tile, tri.shape[0]), reach)
+    return tiles, idx, near, depth < 0
+
+
+_BISECTIONS = 12  # the K-th distance to ~(tile depth + reach) / 4096 px
+
+
+def _nearest_faces(signed: Float[Array, "M F"], k: int, reach: float) -> tuple[Int[Array, "M K"], Array]:
+    """Pick up to ``k`` faces per row within ``reach``, the nearest (lowest ``signed``) where more are.
+
+    The set of ``jax.lax.top_k(-signed, k)`` within reach, but found by bisecting each row's
+    threshold on ``signed`` and taking the faces at or below it in index order: on a CPU
+    ``top_k`` of 40 among 260 faces cost 2.3 ms a two-view frame, 70 % of the silhouette.
+    Ties at the ``k``-th distance (a fan of faces around the vertex nearest the centre), and
+    faces within ``2⁻¹²`` of the bisected span of it, are taken in index order.
+    Returns the face indices ``(M, k)`` and whether each slot holds a face.
+    """
+    crowded = jnp.sum(signed <= reach, axis=-1) > k
+    lo, hi = jnp.min(signed, axis=-1), jnp.full(signed.shape[:1], reach, signed.dtype)
+
+    def halve(_, bounds):  # keeps count(signed <= lo) <= k < count(signed <= hi)
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        fits = jnp.sum(signed <= mid[:, None], axis=-1) <= k
+        return jnp.where(fits, mid, lo), jnp.where(fits, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, _BISECTIONS, halve, (lo, hi))
+    below = signed <= jnp.where(crowded, lo, reach)[:, None]
+    band = crowded[:, None] & (signed > lo[:, None]) & (signed <= hi[:, None])  # the k-th and its neighbours
+    room = k - jnp.sum(below, axis=-1, keepdims=True, dtype=jnp.int32)
+    chosen = below | (band & (jnp.cumsum(band, axis=-1, dtype=jnp.int32) <= room))
+    count = jnp.cumsum(chosen, axis=-1, dtype=jnp.int32)
+    slots = jnp.arange(1, k + 1, dtype=jnp.int32)
+    idx = jax.vmap(lambda c: jnp.searchsorted(c, slots, side="left", method="scan"))(count)
+    return jnp.minimum(idx, signed.shape[-1] - 1), slots[None] <= count[:, -1:]
 
 
 def tile_overflow(
