@@ -108,6 +108,22 @@ def test_fitted_on_named_frames_recognises_an_unseen_empty_frame():
     assert min(iou(m, t) for m, t in zip(masks[2:], truth[4:8], strict=True)) >= 0.85
 
 
+def test_no_finger_counts_regions_not_pixels():
+    """One 8-connected region of ``min_area_px`` is a finger; specks adding up to more are not."""
+    m = np.zeros((64, 80), bool)
+    assert is_no_finger(m)
+    m[0, 0] = m[63, 79] = m[0, 79] = m[63, 0] = True  # specks at every corner: the whole view's box
+    m[10:20:2, 10:60:2] = True                         # 125 isolated pixels
+    assert is_no_finger(m, min_area_px=30)
+    m[40:45, 30:36] = True                             # 30 px, touching no speck
+    assert not is_no_finger(m, min_area_px=30) and is_no_finger(m, min_area_px=31)
+    m[45, 36] = True                                   # joins it diagonally (8-connected): 31 px
+    assert not is_no_finger(m, min_area_px=31)
+    alone = np.zeros_like(m)
+    alone[40:45, 30:36] = True                         # the region is its own bounding box
+    assert not is_no_finger(alone, min_area_px=30) and is_no_finger(alone, min_area_px=31)
+
+
 def test_background_difference_alone_is_not_skin_prior_alone():
     """The skin prior is a weight, not a detector: skin-coloured background stays background."""
     views, _ = session_views()

@@ -147,7 +147,12 @@ def is_no_finger(mask: np.ndarray, min_area_px: int = MIN_FINGER_AREA_PX) -> boo
     -------
     ``True`` for an empty or speck-only mask.
     """
-    _, areas, _ = _components(np.asarray(mask) != 0)
+    m = np.asarray(mask) != 0
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    if len(rows) == 0:
+        return True
+    # Its regions all lie in its bounding box: labelling that alone is the cost of the finger's pixels, not the view's.
+    _, areas, _ = _components(m[rows[0]: rows[-1] + 1, cols[0]: cols[-1] + 1])
     return not np.any(areas >= min_area_px)
 
 
