@@ -19,9 +19,9 @@ each tile see only the ``faces_per_tile`` faces nearest its centre by signed dis
 (deepest inside first; found by bisecting a distance threshold, not by sorting). A face
 farther than ``cull_margin`` from every pixel of a tile changes ``A`` there by less than
 ``exp(−cull_tail)`` (< 1e-8 by default), and once one face contains a whole tile by more
-than the margin, ``A = 1`` there whatever the others do. The
-result then equals the dense reference (:func:`soft_silhouette_reference`) unless an
-unsaturated tile has more than ``faces_per_tile`` faces in reach (:func:`tile_overflow`).
+than the margin, ``A = 1`` there whatever the others do. The result then equals the dense
+reference (:func:`soft_silhouette_reference`) unless an unsaturated tile has more than
+``faces_per_tile`` faces in reach (:func:`tile_overflow`).
 
 Only the ``contour_tiles`` tiles nearest the silhouette's contour are evaluated. A tile
 left out is set to 1 when its centre lies inside a face, else 0: a centre deeper than ``r``

@@ -147,12 +147,12 @@ def is_no_finger(mask: np.ndarray, min_area_px: int = MIN_FINGER_AREA_PX) -> boo
     -------
     ``True`` for an empty or speck-only mask.
     """
-    m = np.asarray(mask) != 0
-    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-    if len(rows) == 0:
+    m = (np.asarray(mask) != 0).astype(np.uint8)
+    # Its regions all lie in its bounding box: labelling that alone costs the finger's pixels, not the view's.
+    x, y, w, h = cv2.boundingRect(m)
+    if w == 0:
         return True
-    # Its regions all lie in its bounding box: labelling that alone is the cost of the finger's pixels, not the view's.
-    _, areas, _ = _components(m[rows[0]: rows[-1] + 1, cols[0]: cols[-1] + 1])
+    _, areas, _ = _components(m[y : y + h, x : x + w])
     return not np.any(areas >= min_area_px)
 
 
