@@ -80,7 +80,10 @@ With each tile's faces chosen by a bisected threshold instead of ``jax.lax.top_k
 15.95 → 14.01 frames/s, but single rounds spread over 9.0–30.3 frames/s: no end-to-end
 figure of that day is firm. Labelling a 160-frame session in one process with ``--jobs 1``,
 alternating the checkouts twice, the fit stage took 71.0 and 85.8 → 56.8 and 68.1 ms a frame
-(0.80×; 9.58 and 7.61 → 11.26 and 9.40 frames/s overall; tips 18–26 ms, masks 5–7).
+(0.80×; 9.58 and 7.61 → 11.26 and 9.40 frames/s overall; tips 18–26 ms, masks 5–7). A
+later run, the machine quieter (4bb202a against dd0dd28, ``--repeat 3``): 14.66 → 16.89
+frames/s (1.15×; rounds 12.4–18.4 and 14.0–38.3); on raw frames of the flat scene (``--raw
+flat --repeat 2``) 33.38 → 26.87, rounds 11.4–55.3 and 13.7–40.1: still no firm figure.
 """
 
 from __future__ import annotations
