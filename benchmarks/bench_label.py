@@ -84,6 +84,16 @@ alternating the checkouts twice, the fit stage took 71.0 and 85.8 → 56.8 and 6
 later run, the machine quieter (4bb202a against dd0dd28, ``--repeat 3``): 14.66 → 16.89
 frames/s (1.15×; rounds 12.4–18.4 and 14.0–38.3); on raw frames of the flat scene (``--raw
 flat --repeat 2``) 33.38 → 26.87, rounds 11.4–55.3 and 13.7–40.1: still no firm figure.
+
+Where the fit stage's time goes (2026-12-25, e439956, a 160-frame session with masks,
+``autolabel.track.fit_frames`` in one process, warm): fit 50–57 ms a frame for 6.0 solver
+steps a frame, each step one Jacobian of the residuals (6.64 ms a frame for both views, under
+``lax.map``; the residuals alone 2.50), so the steps take ~40 ms and the losses of the
+tracked start and of the first start hypothesis, evaluated before every solve, ~5. Never
+rescoring the hypotheses after a usable fit (``rescore_margin=1e9``) changed nothing
+measurable (fit 57.3 and 50.1 against 52.2 and 54.3 ms). Tips 19–22 ms a frame: starting
+``detect_tips``' second pass from the first pass's tip took 17.3 against 19.1 ms but moved
+one rear tip of 320 by 5.3 px (1.6 → 3.9 px from the truth), so it was not taken.
 """
 
 from __future__ import annotations

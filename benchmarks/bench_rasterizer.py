@@ -33,6 +33,14 @@ and 9.46 → 7.27 and 6.52 (4.49 and 4.32 → 4.09 and 3.38, 14.59 and 11.66 →
 with ``vmap``). Values unchanged: fast vs dense max |ΔA| 1.9e-4 and ‖ΔJ‖/‖J‖ 2.1e-5 before
 and after, fast vs every tile 0. (Taking the faces at the bisected threshold in index order
 without filling the ties at the ``k``-th distance had given 2.8e-4.)
+
+Tried and not taken (2026-12-25, e439956, ``--batch 32``, the variants timed in one process
+and interleaved, 9 rounds, values equal to the last bit): the running counts of
+``_nearest_faces`` by a matmul with a triangular matrix of ones instead of ``jnp.cumsum``, 2×
+as fast on their own, gave a silhouette of 2.49 against 2.33 ms a frame with ``lax.map`` and
+a Jacobian of 6.57 against 6.27; choosing the contour tiles with ``_nearest_faces`` instead
+of ``jax.lax.top_k`` on top of it, 2.50 and 6.49. Separate runs of this script, alternated,
+scattered by more than that (Jacobian 7.2–9.2 ms): compare such variants in one process.
 """
 
 from __future__ import annotations
