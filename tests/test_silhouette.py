@@ -707,7 +707,9 @@ def test_vmap_over_frames_and_views_equals_loop(mesh):
         for v, name in enumerate(("rear", "top")):
             ref = np.asarray(one(rig[name], origins[v], rotvecs[k], trans[k]))
             assert ref.max() > 0.99
-            np.testing.assert_allclose(np.asarray(batched[k, v]), ref, atol=1e-6)
+            # float32 sums taken in another order under vmap: up to 3.8e-6 on an AMD EPYC CPU
+            # (1e-6 had held on the machines before); a wrong batching is off by far more.
+            np.testing.assert_allclose(np.asarray(batched[k, v]), ref, atol=2e-5)
     # The views differ (so a wrong stacking would be caught).
     assert np.abs(np.asarray(batched[0, 0]) - np.asarray(batched[0, 1])).max() > 0.5
     # Jacobians batch too: jacfwd under vmap over frames equals the per-frame jacfwd.
