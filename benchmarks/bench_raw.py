@@ -244,6 +244,28 @@ seed 12 had lost 12 desk index frames whose rear masks grew onto the wood (390 a
 Its cost, seed 13's sessions in one process (``jobs=1``), alternating twice: 9.58 and 9.82
 frames/s before, 8.84 and 8.57 after; the masks stage 8.8, 8.4 → 21.0, 20.8 ms a frame.
 
+A seed no check was chosen on (2026-12-25, ``--seed 14 --segmenters built-in,learned``,
+e439956, an AMD EPYC machine): built-in 0 labels > 5 mm and 0 no-finger frames accepted (flat
+IoU 0.98, 100 % accepted, median 0.30–1.66 mm; flat-noisy 76–80 %, 0.24–1.65 mm; desk 0–89 %;
+cluttered refused). Learned (50 masks, hold-out IoU 0.890, lower than the 0.91–0.93 of other
+seeds): **12 labels > 5 mm** (4.5–17.4 mm), all in the desk left index, 0 no-finger frames. Its
+rear masks stop short where the fingertip hangs over the wood desk, which has its colour: in
+frames 3–10 at the DIP joint (rear tips 8–13 px off), in frames 38–42 at the middle phalanx
+(26–27 px off); the top view is right, the error lies along the rear view's epipolar line
+(ray gap 0.1–1.2 mm), and the fit follows. Only the rear view's ``finger_past_tip`` shows it
+(0.42–1.00; top 0.00), and one view does not separate: on the true masks of these 16 sessions
+12 of 644 frames have 0.9 or more in one view (a right thumb's rear view pointing at the
+desk, cluttered top views), and the built-in masks' good desk labels 0.41–0.78. Not fixed.
+
+The thumb's tip cap modelled by a larger sphere (``TipSettings.tip_radius_factor_thumb``
+0.40, against 0.34 for every digit; 2026-12-25), seed 14's 8 thumb sessions labelled again
+(accepted, median, p95 in mm; the index sessions are unchanged by construction): built-in flat
+right thumb 46 → 46, 1.66 → 0.95, 2.14 → 1.57; flat-noisy right thumb 36 → 37, 1.65 → 1.02,
+2.69 → 2.41; learned (the same model) flat right thumb 46 → 46, 1.51 → 1.10, 2.52 → 2.10;
+flat-noisy 35 → 37, 1.63 → 1.23; desk 10 → 10, 3.57 → 3.40; cluttered 8 → 10, 2.62 → 2.31;
+the left thumbs' rows unchanged; 0 labels > 5 mm and 0 no-finger frames accepted before and
+after.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 

@@ -77,7 +77,7 @@ def _evaluate(path, hand, digit):
                    rest=0, results=[]) for v in VIEWS}
     for i, masks in enumerate(frames):
         contour, X = tips.detect_tips(masks, rig, hand, digit, mesh.length_mm, CONTOUR_ONLY)
-        results, _ = tips.correct_vertices(contour, rig, X, mesh.length_mm)  # = detect_tips' default
+        results, _ = tips.correct_vertices(contour, rig, X, mesh.length_mm, digit=digit)  # = detect_tips' default
         dip = {v: synth.project_cv(rig[v], truth.translation[i][None])[0][0] for v in VIEWS}
         for j, v in enumerate(VIEWS):
             r, o = results[v], out[v]
@@ -211,7 +211,7 @@ def test_distal_only_masks(sessions, hand, digit):
     for i in range(len(truth.stems)):
         masks = {v: truth.distal_mask[i, j] for j, v in enumerate(VIEWS)}
         contour, X = tips.detect_tips(masks, rig, hand, digit, length, CONTOUR_ONLY)
-        results, _ = tips.correct_vertices(contour, rig, X, length)
+        results, _ = tips.correct_vertices(contour, rig, X, length, digit=digit)
         for j, v in enumerate(VIEWS):
             dip = synth.project_cv(rig[v], truth.translation[i][None])[0][0]
             ct = contour_tip(truth.distal_mask[i, j], truth.tip_2d[i, j], dip)
@@ -503,14 +503,14 @@ def test_theta_factor_reaches_the_vertex_correction(sessions):
         for masks in _read_masks(path, N_FRAMES):
             # The same contour tips and θ for every factor: only the correction's gate differs.
             contour, X = tips.detect_tips(masks, rig, END_ON[0], END_ON[1], length, CONTOUR_ONLY)
-            results, X2 = tips.correct_vertices(contour, rig, X, length, s)
+            results, X2 = tips.correct_vertices(contour, rig, X, length, s, END_ON[1])
             if results[END_ON[2]].on_vertex:
                 n += 1
             else:
                 assert X2 is X and all(results[v] is contour[v] for v in VIEWS)
         corrected[factor] = n
     # The default corrects most frames of this end-on view; a huge factor shrinks the cap's
-    # radius (0.34 / factor · θ) below any silhouette-tip shift, a tiny one accepts every shift.
+    # radius (tip_radius_factor_for / factor · θ) below any silhouette-tip shift, a tiny one accepts every shift.
     assert corrected[1.1] >= N_FRAMES // 2, corrected
     assert corrected[1e3] == 0, corrected
     assert corrected[0.05] >= corrected[1.1], corrected
@@ -564,3 +564,26 @@ def test_detect_tips_is_its_two_passes_of_detect_tip(sessions):
                 assert got[v].theta_px == want[v].theta_px and got[v].warnings == want[v].warnings
             outcomes.add((was_cut(first["top"]), was_cut(want["top"])))
     assert {(False, False), (True, True)} <= outcomes and outcomes - {(False, False), (True, True)}, outcomes
+
+
+
+def test_thumb_cap_radius_brings_end_on_tips_nearer_the_vertex(tmp_path):
+    """A thumb's tip cap at ``tip_radius_factor_thumb`` puts the end-on view's tips nearer the vertex than 0.34."""
+    hand, digit, view = END_ON
+    length = builtin(digit).length_mm
+    settings = {"thumb": tips.TipSettings(), "index": tips.TipSettings(tip_radius_factor_thumb=None)}
+    medians = {name: [] for name in settings}
+    for seed in range(8):
+        path = tmp_path / f"s{seed}"
+        synth.make_session(path, hand, digit, motion="tap", n_frames=N_FRAMES, rgb=False, seed=seed)
+        truth = synth.load_truth(path)
+        rig = load_rig(path / "rig.json")
+        frames = _read_masks(path, N_FRAMES)
+        for name, s in settings.items():
+            e = [np.hypot(*(tips.detect_tips(masks, rig, hand, digit, length, s)[0][view].tip_uv
+                            - truth.tip_2d[i, VIEWS.index(view)])) for i, masks in enumerate(frames)]
+            medians[name].append(np.median(e))
+    # Measured: the mean of the 8 sessions' medians 1.99 against 2.52 px, nearer on 6 of 8, farther
+    # on 1 (seed 0: 1.68 against 1.35 px).
+    thumb, index = np.mean(medians["thumb"]), np.mean(medians["index"])
+    assert thumb <= 0.9 * index, f"thumb factor {np.round(medians['thumb'], 2)}; 0.34 {np.round(medians['index'], 2)}"

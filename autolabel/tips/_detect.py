@@ -450,4 +450,4 @@ def detect_tips(
     X2, gap = triangulated(out)
     if X2 is not None and gap <= settings.max_ray_gap_mm:
         X = X2
-    return correct_vertices(out, rig, X, length_mm, settings)
+    return correct_vertices(out, rig, X, length_mm, settings, digit)

@@ -138,6 +138,17 @@ class TipSettings:
     tip_radius_factor : radius of the sphere that models the tip cap, over the phalanx
         length (the built-in meshes: a 9 × 8.5 × 6–7.6 mm cap on a 23.5 mm thumb,
         7.5 × 7.2 × 5–6.4 mm on a 19.5 mm index; 0.34 fitted the synthetic views).
+    tip_radius_factor_thumb : the same for a thumb (None: ``tip_radius_factor``). A right
+        thumb points at the rear camera, which sees its cap nearly end-on, where a sphere of
+        0.34 put the corrected rear tip 2.7–3.3 px from the vertex (median, true masks of
+        raw synthetic sessions, biased toward the finger) and 0.40 puts it 1.8–2.0 px.
+        Through the fit (masked synthetic sessions, seeds 0 and 1, 30 frames): right thumb
+        median 0.84 → 0.51 and 1.54 → 0.67 mm on clean masks, 2.10 → 2.01 and 2.02 → 2.00
+        mm on noisy ones; left thumbs, whose rear view sees the cap from the side, did not
+        change. Labelled from raw frames (``benchmarks/bench_raw.py --seed 14``), the right
+        thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
+        (flat-noisy), no label > 5 mm before or after. The index fingers keep 0.34: 0.40
+        moved their rows by up to +0.06 mm (noisy left index) and their p95 by up to +0.56 mm.
     rim_radius_factor : radius of the phalanx's DIP end over its length (the built-in
         meshes: half widths 9.5 and 8 mm), for the cut radius of a corrected view.
     max_width_factor : before the tip is sought, parts of the mask wider than this times the
@@ -169,6 +180,7 @@ class TipSettings:
     max_theta_ratio: float = 1.6
     vertex_min_px: float | None = 4.0
     tip_radius_factor: float = 0.34
+    tip_radius_factor_thumb: float | None = 0.40
     rim_radius_factor: float = 0.41
     max_width_factor: float | None = 2.5
     chord_axis_views: tuple[str, ...] = ("rear",)
@@ -203,6 +215,8 @@ class TipSettings:
             raise ValueError(f"vertex_min_px must be >= 0 or None, got {self.vertex_min_px}")
         if not (self.tip_radius_factor > 0 and self.rim_radius_factor > 0):
             raise ValueError("tip_radius_factor and rim_radius_factor must be positive")
+        if self.tip_radius_factor_thumb is not None and not self.tip_radius_factor_thumb > 0:
+            raise ValueError(f"tip_radius_factor_thumb must be positive or None, got {self.tip_radius_factor_thumb}")
         views = (self.chord_axis_views,) if isinstance(self.chord_axis_views, str) else self.chord_axis_views
         object.__setattr__(self, "chord_axis_views", tuple(views))
 
@@ -226,6 +240,12 @@ class TipSettings:
             if s > score:
                 best, score = d, s
         return best
+
+    def tip_radius_factor_for(self, digit: str | None) -> float:
+        """Return the tip cap's radius over the phalanx length for ``digit`` (None: ``tip_radius_factor``)."""
+        if digit == "thumb" and self.tip_radius_factor_thumb is not None:
+            return self.tip_radius_factor_thumb
+        return self.tip_radius_factor
 
     def theta_for(self, view: str) -> float | None:
         """θ (px) fixed for ``view`` by ``theta_px``, or None."""

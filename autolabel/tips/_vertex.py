@@ -97,13 +97,14 @@ def correct_vertices(
     tip_mm,
     length_mm: float,
     settings: TipSettings = TipSettings(),
+    digit: str | None = None,
 ) -> tuple[dict[str, TipResult], np.ndarray | None]:
     """Move each view's tip onto the projected tip vertex where it lies inside the silhouette.
 
     The phalanx's 3D axis comes from the views' image directions
     (:func:`autolabel.geometry.phalanx_axis`; :func:`~autolabel.tips.chord_axis` in
     ``settings.chord_axis_views``, the refined part's principal axis elsewhere); with the tip
-    cap as a sphere of radius ``settings.tip_radius_factor · length_mm``, :func:`vertex_offset`
+    cap as a sphere of radius ``settings.tip_radius_factor_for(digit) · length_mm``, :func:`vertex_offset`
     says how far inside each view's vertex projects. Views where that is at least
     ``settings.vertex_min_px`` have their tip shifted by it, the tip is triangulated again,
     and those views take its projection as their tip (which also pulls them onto the other
@@ -111,7 +112,7 @@ def correct_vertices(
     projected DIP end (:func:`rim_theta`, never more than before; views with θ fixed by
     ``settings.theta_px`` keep it). Nothing is moved when the axis disagrees with a view's
     image direction, or when a moved view's silhouette tip lies farther from its contour tip
-    than the tip cap's image radius, ``tip_radius_factor / theta_factor · θ``.
+    than the tip cap's image radius, that factor ``/ theta_factor · θ``.
 
     Parameters
     ----------
@@ -120,6 +121,7 @@ def correct_vertices(
     tip_mm : (3,) mm, the tip triangulated from ``results``, or None (nothing is done).
     length_mm : phalanx length.
     settings : :class:`~autolabel.tips.TipSettings`.
+    digit : ``"thumb"`` or ``"index"``, for the tip cap's radius; None: ``settings.tip_radius_factor``.
 
     Returns
     -------
@@ -143,7 +145,8 @@ def correct_vertices(
         p = project_points(rig[v], np.stack([X, X + a]))
         if (p[1] - p[0]) @ np.asarray(axes[v], float) <= 0:
             return dict(results), tip_mm
-    radius = settings.tip_radius_factor * length_mm
+    factor = settings.tip_radius_factor_for(digit)
+    radius = factor * length_mm
     moved = [v for v in views if np.hypot(*vertex_offset(rig[v], X, a, radius)) >= settings.vertex_min_px]
     if not moved:
         return dict(results), tip_mm
@@ -153,7 +156,7 @@ def correct_vertices(
         base[v] = extreme_point(mask[v], tip[v], p[1] - p[0], theta[v])
         # Both are points of the tip cap, whose image radius is about this (θ = factor·f·L/Z):
         # farther apart, the axis does not fit this view.
-        cap_px = settings.tip_radius_factor / settings.theta_factor * theta[v]
+        cap_px = factor / settings.theta_factor * theta[v]
         if np.hypot(*(base[v] - tip[v])) > cap_px:
             return dict(results), tip_mm
     for _ in range(2):  # the offsets depend a little on the tip's position
