@@ -142,13 +142,15 @@ class TipSettings:
         thumb points at the rear camera, which sees its cap nearly end-on, where a sphere of
         0.34 put the corrected rear tip 2.7–3.3 px from the vertex (median, true masks of
         raw synthetic sessions, biased toward the finger) and 0.40 puts it 1.8–2.0 px.
-        Through the fit (masked synthetic sessions, seeds 0 and 1, 30 frames): right thumb
-        median 0.84 → 0.51 and 1.54 → 0.67 mm on clean masks, 2.10 → 2.01 and 2.02 → 2.00
-        mm on noisy ones; left thumbs, whose rear view sees the cap from the side, did not
-        change. Labelled from raw frames (``benchmarks/bench_raw.py --seed 14``), the right
-        thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
-        (flat-noisy), no label > 5 mm before or after. The index fingers keep 0.34: 0.40
-        moved their rows by up to +0.06 mm (noisy left index) and their p95 by up to +0.56 mm.
+        Through the fit (``benchmarks/bench_fit.py``, right thumb, seeds 0–3): clean masks
+        median 0.84, 1.54, 0.89, 2.30 → 0.51, 0.67, 0.47, 2.16 mm; with ``MaskNoise`` 2.04,
+        2.03, 1.84, 2.45 → 2.35, 1.91, 1.89, 2.59 mm (mean +0.09 mm; p95 mean 3.90 → 3.75),
+        a cost taken for the clean masks and the raw frames: labelled from those
+        (``benchmarks/bench_raw.py --seed 14``, the built-in segmenter and a learned one) the
+        right thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
+        (flat-noisy), no label > 5 mm before or after. Left thumbs, whose rear view sees the
+        cap from the side, did not change. The index fingers keep 0.34: 0.40 moved their rows
+        by up to +0.06 mm (noisy left index) and their p95 by up to +0.56 mm.
     rim_radius_factor : radius of the phalanx's DIP end over its length (the built-in
         meshes: half widths 9.5 and 8 mm), for the cut radius of a corrected view.
     max_width_factor : before the tip is sought, parts of the mask wider than this times the
