@@ -144,10 +144,11 @@ class TipSettings:
         raw synthetic sessions, biased toward the finger) and 0.40 puts it 1.8–2.0 px.
         Through the fit (``benchmarks/bench_fit.py``, right thumb, seeds 0–3): clean masks
         median 0.84, 1.54, 0.89, 2.30 → 0.51, 0.67, 0.47, 2.16 mm; with ``MaskNoise`` 2.04,
-        2.03, 1.84, 2.45 → 2.35, 1.91, 1.89, 2.59 mm (mean +0.09 mm; p95 mean 3.90 → 3.75),
-        a cost taken for the clean masks and the raw frames: labelled from those
-        (``benchmarks/bench_raw.py --seed 14``, the built-in segmenter and a learned one) the
-        right thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
+        2.03, 1.84, 2.45 → 2.35, 1.91, 1.89, 2.59 mm (mean +0.09 mm; p95 mean 3.90 → 3.75;
+        0.37 between the two: clean mean 1.09, noisy 2.11 mm, against 1.39 and 2.09 at 0.34
+        and 0.95 and 2.18 at 0.40), a cost taken for the clean masks and the raw frames:
+        labelled from those (``benchmarks/bench_raw.py --seed 14``, the built-in segmenter
+        and a learned one) the right thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
         (flat-noisy), no label > 5 mm before or after. Left thumbs, whose rear view sees the
         cap from the side, did not change. The index fingers keep 0.34: 0.40 moved their rows
         by up to +0.06 mm (noisy left index) and their p95 by up to +0.56 mm.
