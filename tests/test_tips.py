@@ -566,7 +566,6 @@ def test_detect_tips_is_its_two_passes_of_detect_tip(sessions):
     assert {(False, False), (True, True)} <= outcomes and outcomes - {(False, False), (True, True)}, outcomes
 
 
-
 def test_thumb_cap_radius_brings_end_on_tips_nearer_the_vertex(tmp_path):
     """A thumb's tip cap at ``tip_radius_factor_thumb`` puts the end-on view's tips nearer the vertex than 0.34."""
     hand, digit, view = END_ON
@@ -579,9 +578,11 @@ def test_thumb_cap_radius_brings_end_on_tips_nearer_the_vertex(tmp_path):
         truth = synth.load_truth(path)
         rig = load_rig(path / "rig.json")
         frames = _read_masks(path, N_FRAMES)
+        # The contour tips once; only the correction (= detect_tips' last step) differs.
+        contours = [tips.detect_tips(masks, rig, hand, digit, length, CONTOUR_ONLY) for masks in frames]
         for name, s in settings.items():
-            e = [np.hypot(*(tips.detect_tips(masks, rig, hand, digit, length, s)[0][view].tip_uv
-                            - truth.tip_2d[i, VIEWS.index(view)])) for i, masks in enumerate(frames)]
+            e = [np.hypot(*(tips.correct_vertices(contour, rig, X, length, s, digit)[0][view].tip_uv
+                            - truth.tip_2d[i, VIEWS.index(view)])) for i, (contour, X) in enumerate(contours)]
             medians[name].append(np.median(e))
     # Measured: the mean of the 8 sessions' medians 1.99 against 2.52 px, nearer on 6 of 8, farther
     # on 1 (seed 0: 1.68 against 1.35 px).

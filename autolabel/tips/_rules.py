@@ -148,10 +148,11 @@ class TipSettings:
         0.37 between the two: clean mean 1.09, noisy 2.11 mm, against 1.39 and 2.09 at 0.34
         and 0.95 and 2.18 at 0.40), a cost taken for the clean masks and the raw frames:
         labelled from those (``benchmarks/bench_raw.py --seed 14``, the built-in segmenter
-        and a learned one) the right thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat), 1.63–1.65 → 1.02–1.23 mm
-        (flat-noisy), no label > 5 mm before or after. Left thumbs, whose rear view sees the
-        cap from the side, did not change. The index fingers keep 0.34: 0.40 moved their rows
-        by up to +0.06 mm (noisy left index) and their p95 by up to +0.56 mm.
+        and a learned one) the right thumbs' median went 1.51–1.66 → 0.95–1.10 mm (flat),
+        1.63–1.65 → 1.02–1.23 mm (flat-noisy), no label > 5 mm before or after. Left thumbs,
+        whose rear view sees the cap from the side, did not change. The index fingers keep
+        0.34: 0.40 moved their rows by up to +0.06 mm (noisy left index) and their p95 by up
+        to +0.56 mm.
     rim_radius_factor : radius of the phalanx's DIP end over its length (the built-in
         meshes: half widths 9.5 and 8 mm), for the cut radius of a corrected view.
     max_width_factor : before the tip is sought, parts of the mask wider than this times the

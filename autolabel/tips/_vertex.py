@@ -104,8 +104,8 @@ def correct_vertices(
     The phalanx's 3D axis comes from the views' image directions
     (:func:`autolabel.geometry.phalanx_axis`; :func:`~autolabel.tips.chord_axis` in
     ``settings.chord_axis_views``, the refined part's principal axis elsewhere); with the tip
-    cap as a sphere of radius ``settings.tip_radius_factor_for(digit) · length_mm``, :func:`vertex_offset`
-    says how far inside each view's vertex projects. Views where that is at least
+    cap as a sphere of radius ``settings.tip_radius_factor_for(digit) · length_mm``,
+    :func:`vertex_offset` says how far inside each view's vertex projects. Views where that is at least
     ``settings.vertex_min_px`` have their tip shifted by it, the tip is triangulated again,
     and those views take its projection as their tip (which also pulls them onto the other
     view's epipolar line), with the cut redone around it at the radius that reaches the
