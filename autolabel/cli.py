@@ -72,7 +72,7 @@ def cmd_label(args) -> int:
         if args.tip_vertex is None:
             raise SettingsError(f"{args.mesh}: --mesh needs --tip-vertex N (the index of the tip vertex)")
         mesh = load_mesh(args.mesh, args.tip_vertex)
-    segmenter = (load_segmenter(args.segmenter, refine_px=args.refine_px) if args.segmenter
+    segmenter = (load_segmenter(args.segmenter, refine_px=args.refine_px, grow_above=args.grow_above) if args.segmenter
                  else BackgroundSkinSegmenter(refine_px=args.refine_px))
     rep = label_sessions(
         args.sessions, args.out, settings, mesh=mesh, hand=args.hand, digit=args.digit,
@@ -136,7 +136,7 @@ def cmd_segment_apply(args) -> int:
 
     from .segment import load_segmenter, write_session_masks
 
-    model = load_segmenter(args.model, refine_px=args.refine_px)
+    model = load_segmenter(args.model, refine_px=args.refine_px, grow_above=args.grow_above)
     t0 = time.perf_counter()
     written = write_session_masks(model, args.session, force=args.force)
     seconds = time.perf_counter() - t0
@@ -150,6 +150,9 @@ def _add_refine_px(parser) -> None:
     parser.add_argument("--refine-px", type=int, default=3, metavar="PX",
                         help="how far a model's mask outlines may move onto the view's edges, or the built-in "
                              "segmenter's grow (autolabel.segment.refine_boundary; 0: off; default 3)")
+    parser.add_argument("--grow-above", type=float, default=0.3, metavar="P",
+                        help="a model's masks take in the pixels of finger probability above P that touch those "
+                             "above 0.5 (autolabel.segment.hysteresis_mask; 0.5: off; default 0.3)")
 
 
 def cmd_segment_self_train(args) -> int:

@@ -333,10 +333,11 @@ def test_label_passes_the_loaded_segmenter(session, tmp_path, monkeypatch):
                      "--quiet"]) == 0
     seg = seen["segmenter"]
     assert isinstance(seg, NetworkSegmenter) and seg.views == ("rear", "top") and seg.refine_px == 3
+    assert seg.grow_above == 0.3
     assert seg(np.zeros((1, 256, 256, 3), np.uint8), "top").shape == (1, 256, 256)
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--segmenter", str(path),
-                     "--refine-px", "0", "--quiet"]) == 0
-    assert seen["segmenter"].refine_px == 0
+                     "--refine-px", "0", "--grow-above", "0.5", "--quiet"]) == 0
+    assert seen["segmenter"].refine_px == 0 and seen["segmenter"].grow_above == 0.5
     # Without a model, the built-in segmenter, whose outlines grow by --refine-px.
     assert cli.main(["label", str(session.path), "--out", str(tmp_path / "o.parquet"), "--quiet"]) == 0
     assert seen["segmenter"] == BackgroundSkinSegmenter()

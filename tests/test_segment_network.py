@@ -30,10 +30,12 @@ from autolabel.segment import (
     TrainSettings,
     UNet,
     augment,
+    hysteresis_mask,
     load_samples,
     load_segmenter,
     mask_iou,
     read_model_header,
+    refine_boundary,
     run_segmenter,
     save_segmenter,
     train_segmenter,
@@ -88,12 +90,47 @@ def test_segmenter_masks_have_the_views_shape_and_ignore_batch_padding():
     prob = seg.probabilities(views, "top")
     assert prob.shape == (5, 40, 56) and prob.dtype == np.float32
     assert 0 <= prob.min() and prob.max() <= 1
-    np.testing.assert_array_equal(seg(views, "top"), prob > 0.5)
+    expected = [refine_boundary(im, hysteresis_mask(p, seg.grow_above), seg.refine_px)
+                for im, p in zip(views, prob, strict=True)]
+    np.testing.assert_array_equal(seg(views, "top"), expected)
     # Each frame's answer is its own: alone, or in a batch padded with zeros, the same.
     np.testing.assert_allclose(seg.probabilities(views[4:5], "top")[0], prob[4], atol=1e-6)
     np.testing.assert_allclose(seg.probabilities(views[:1], "top")[0], prob[0], atol=1e-6)
     # The view channel matters: the same images read as the other view give other numbers.
     assert not np.allclose(seg.probabilities(views, "rear"), prob)
+
+
+def test_hysteresis_keeps_weak_pixels_only_where_they_touch_strong_ones():
+    # A strong blob, a weak ramp on from it (a fingertip the network doubts), and a weak island apart.
+    prob = np.zeros((20, 30), np.float32)
+    prob[5:10, 2:8] = 0.9
+    prob[5:10, 8:14] = np.linspace(0.45, 0.15, 6)
+    prob[14:18, 20:26] = 0.4
+    grown = hysteresis_mask(prob, 0.2)
+    expected = np.zeros_like(grown)
+    expected[5:10, 2:13] = True                     # the ramp down to 0.21; its last column (0.15) stays out
+    np.testing.assert_array_equal(grown, expected)
+    np.testing.assert_array_equal(hysteresis_mask(prob, 0.5), prob > 0.5)
+    assert not hysteresis_mask(np.full((4, 4), 0.4, np.float32), 0.1).any()     # nothing strong to grow from
+
+
+def test_segmenter_grows_its_masks_by_hysteresis():
+    # A known probability map in place of the network's: a strong finger whose tip the network doubts.
+    prob = np.zeros((3, 40, 56), np.float32)
+    prob[:, 10:30, 5:25] = 0.9
+    prob[:, 15:25, 25:35] = 0.35
+
+    class Doubting(NetworkSegmenter):
+        def probabilities(self, views, view):
+            return prob[: len(views)]
+
+    base = _untrained(batch=4)
+    views = np.zeros((3, 40, 56, 3), np.uint8)
+    grown = Doubting(base.net, base.settings, base.views, refine_px=0, grow_above=0.3)(views, "rear")
+    plain = Doubting(base.net, base.settings, base.views, refine_px=0, grow_above=0.5)(views, "rear")
+    np.testing.assert_array_equal(plain, prob > 0.5)
+    np.testing.assert_array_equal(grown, prob > 0.3)
+    assert NetworkSegmenter.grow_above == 0.3
 
 
 def test_unknown_view_is_a_model_error():

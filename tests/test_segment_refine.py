@@ -21,6 +21,7 @@ from autolabel.segment import (
     NetworkSegmenter,
     NetworkSettings,
     UNet,
+    hysteresis_mask,
     mask_iou,
     refine_boundary,
 )
@@ -150,13 +151,13 @@ def test_refine_on_a_raw_desk_scene(tmp_path):
 
 
 def test_network_segmenter_refines_its_masks():
-    """The segmenter's masks are its thresholded probabilities with the boundary refined."""
+    """The segmenter's masks are its thresholded (and grown) probabilities with the boundary refined."""
     import jax
 
     image, _ = _capsule_scene()
     model = NetworkSegmenter(UNet(5, (4, 8), key=jax.random.PRNGKey(0)), NetworkSettings(32, (4, 8)),
                              ("rear", "top"), batch=2, refine_px=3)
-    plain = model.probabilities(image[None], "rear")[0] > 0.5
+    plain = hysteresis_mask(model.probabilities(image[None], "rear")[0], model.grow_above)
     got = model(image[None], "rear")[0]
     np.testing.assert_array_equal(got, refine_boundary(image, plain, 3))
     off = NetworkSegmenter(model.net, model.settings, model.views, batch=2, refine_px=0)

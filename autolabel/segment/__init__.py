@@ -48,6 +48,7 @@ from ._network import (
     NetworkSegmenter,
     NetworkSettings,
     UNet,
+    hysteresis_mask,
     load_segmenter,
     read_model_header,
     save_segmenter,
@@ -71,7 +72,7 @@ __all__ = [
     "MASKS_DIR", "MASKS_NPZ", "MODEL_FORMAT", "AugmentSettings", "BackgroundModel", "BackgroundSkinSegmenter",
     "MaskQuality", "MaskWarning", "NetworkSegmenter", "NetworkSettings", "Sample", "Segmenter", "TrainReport",
     "TrainSettings", "UNet", "augment", "check_mask", "choose_background_frames", "describe_segmenter",
-    "fit_background", "is_no_finger", "load_masks", "load_samples", "load_segmenter", "mask_iou",
+    "fit_background", "hysteresis_mask", "is_no_finger", "load_masks", "load_samples", "load_segmenter", "mask_iou",
     "read_model_header", "refine_boundary", "run_segmenter", "save_segmenter", "segmentation_loss",
     "skin_likelihood", "train_segmenter", "write_session_masks",
 ]
@@ -132,7 +133,7 @@ def describe_segmenter(segmenter: Segmenter | None) -> dict[str, Any]:
 
     ``None`` is the default :class:`BackgroundSkinSegmenter`. The built-in segmenter is its
     settings (``{"kind": "built-in", ...}``, without the fitted backgrounds), a
-    :class:`NetworkSegmenter` its weights' SHA-256 and ``refine_px`` (``{"kind": "model",
+    :class:`NetworkSegmenter` its weights' SHA-256, ``refine_px`` and ``grow_above`` (``{"kind": "model",
     ...}``), any other callable its type (``{"kind": "custom", "type": ...}``).
     """
     segmenter = BackgroundSkinSegmenter() if segmenter is None else segmenter
@@ -140,6 +141,7 @@ def describe_segmenter(segmenter: Segmenter | None) -> dict[str, Any]:
         fields = [f.name for f in dataclasses.fields(segmenter) if f.compare]
         return {"kind": "built-in", **{name: to_dict(getattr(segmenter, name)) for name in fields}}
     if isinstance(segmenter, NetworkSegmenter):
-        return {"kind": "model", "weights_sha256": weights_sha256(segmenter.net), "refine_px": segmenter.refine_px}
+        return {"kind": "model", "weights_sha256": weights_sha256(segmenter.net), "refine_px": segmenter.refine_px,
+                "grow_above": segmenter.grow_above}
     kind = type(segmenter)
     return {"kind": "custom", "type": f"{kind.__module__}.{kind.__qualname__}"}

@@ -11,7 +11,8 @@ Input: a view image ``(H, W, 3)`` ``uint8`` RGB resized to ``input_size²`` with
 plus one constant one-hot channel per view the model knows: one set of weights serves both
 mirrors and can still learn what differs between them (background, scale, lighting).
 Output: logits ``(input_size, input_size)``, upsampled bilinearly to ``(H, W)``; finger
-where the probability exceeds 0.5, its boundary then snapped to the full-resolution view
+where the probability exceeds 0.5, grown into the connected pixels above 0.3
+(``NetworkSegmenter.grow_above``), its boundary then snapped to the full-resolution view
 (:func:`~autolabel.segment.refine_boundary`, ``NetworkSegmenter.refine_px``).
 
 A model file (:func:`save_segmenter`, format :data:`MODEL_FORMAT`) is one ``.npz`` that
@@ -48,7 +49,8 @@ from ._masks import MASKS_DIR, MASKS_NPZ
 from ._refine import refine_boundary
 
 __all__ = [
-    "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "load_segmenter",
+    "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "hysteresis_mask",
+    "load_segmenter",
     "read_model_header", "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
 ]
 
@@ -194,8 +196,9 @@ class NetworkSegmenter:
     """A trained :class:`UNet` as a :class:`~autolabel.segment.Segmenter`.
 
     ``segmenter(views (N, H, W, 3) uint8, view) -> (N, H, W) bool``: the probability
-    thresholded at 0.5, its boundary moved by at most ``refine_px`` onto the view's own edge
-    (:func:`~autolabel.segment.refine_boundary`); which region is the finger is the pipeline's call.
+    thresholded at 0.5 and grown by hysteresis (``grow_above``), its boundary moved by at most
+    ``refine_px`` onto the view's own edge (:func:`~autolabel.segment.refine_boundary`); which
+    region is the finger is the pipeline's call.
     Inference is jitted on batches of ``batch`` frames (the last one padded), so a session
     compiles once per view size.
 
@@ -211,6 +214,18 @@ class NetworkSegmenter:
         thresholded probability as it is). The default 3 took the labels of raw synthetic
         sessions from 1.25–3.2 mm to 0.3–1.2 mm median on flat and desk scenes
         (``benchmarks/bench_raw.py``).
+    grow_above : pixels whose probability exceeds this join the mask where they connect to
+        one above 0.5 (hysteresis, :func:`hysteresis_mask`), before the refinement; 0.5: the
+        plain threshold. A network trained on few masks doubts the parts of the finger that
+        look least like its examples (a shaded rim, a tip over a table of its colour) and
+        gives them 0.2–0.5, not 0; its masks then stop short, and the 2D tip with them. On
+        16 raw synthetic sessions (``benchmarks/bench_raw.py --seed 14``, a network trained
+        on 50 masks) 0.3 took the accepted labels more than 5 mm off from 3 to 0 (a top mask
+        short of a fingertip over the screen, a rear one missing a thumb's shaded side) and
+        p95 2.33 → 2.02 mm, 389 → 392 accepted; on the sessions of seed 0, 432 → 443
+        accepted, 0 → 0 more than 5 mm off, median 0.57 → 0.56 mm, p95 1.73 → 1.80. Lower
+        lets in what only resembles the finger: 0.1 grew a thumb's rear masks down onto the
+        knuckles past its tip (seed 14: 7 labels more than 5 mm off), 0.2 one label on seed 0.
     """
 
     net: UNet
@@ -219,6 +234,7 @@ class NetworkSegmenter:
     training: Mapping[str, Any] = field(default_factory=dict)
     batch: int = 8
     refine_px: int = 3
+    grow_above: float = 0.3
 
     def view_code(self, view: str, n: int) -> np.ndarray:
         """``(n, V)`` one-hot rows of ``view``; :class:`~autolabel.errors.ModelError` for a view it does not know."""
@@ -254,9 +270,25 @@ class NetworkSegmenter:
         return out
 
     def __call__(self, views: np.ndarray, view: str) -> np.ndarray:
-        """``(N, H, W)`` bool masks of ``(N, H, W, 3)`` uint8 views: probability > 0.5, boundary refined."""
-        masks = self.probabilities(views, view) > 0.5
-        return np.stack([refine_boundary(image, m, self.refine_px) for image, m in zip(views, masks, strict=True)])
+        """``(N, H, W)`` bool masks of ``(N, H, W, 3)`` uint8 views: p > 0.5 grown to ``grow_above``, refined."""
+        return np.stack([refine_boundary(image, hysteresis_mask(p, self.grow_above), self.refine_px)
+                         for image, p in zip(views, self.probabilities(views, view), strict=True)])
+
+
+def hysteresis_mask(probability: np.ndarray, low: float, high: float = 0.5) -> np.ndarray:
+    """Return ``(H, W)`` bool: the pixels above ``high``, and those above ``low`` 8-connected to them.
+
+    ``probability`` is ``(H, W)``; with ``low >= high`` the plain ``probability > high``.
+    """
+    strong = probability > high
+    if low >= high or not strong.any():
+        return strong
+    n, labels = cv2.connectedComponents((probability > low).astype(np.uint8), connectivity=8)
+    regions = np.asarray(labels, np.intp)
+    keep = np.zeros(n, bool)
+    keep[regions[strong]] = True
+    keep[0] = False
+    return keep[regions]
 
 
 # ----------------------------------------------------------------------------- model files
@@ -359,7 +391,8 @@ def _check_format(path: Path, header: dict) -> None:
                          f"{MODEL_FORMAT!r})")
 
 
-def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3) -> NetworkSegmenter:
+def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3,
+                   grow_above: float = NetworkSegmenter.grow_above) -> NetworkSegmenter:
     """Read a model file written by :func:`save_segmenter`.
 
     Parameters
@@ -367,6 +400,7 @@ def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3) 
     path : the model file.
     batch : frames per compiled inference call (:attr:`NetworkSegmenter.batch`).
     refine_px : :attr:`NetworkSegmenter.refine_px`.
+    grow_above : :attr:`NetworkSegmenter.grow_above`.
 
     Returns
     -------
@@ -407,7 +441,7 @@ def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3) 
     want = header.get("weights", {}).get("sha256") if isinstance(header.get("weights"), dict) else None
     if want != weights_sha256(net):
         raise ModelError(f"{path}: the weights do not match the header's SHA-256 (corrupt or edited file)")
-    return NetworkSegmenter(net, settings, tuple(views), training, batch, refine_px)
+    return NetworkSegmenter(net, settings, tuple(views), training, batch, refine_px, grow_above)
 
 
 # ----------------------------------------------------------------------------- sessions
