@@ -256,7 +256,17 @@ class QualitySettings:
         18 of 436 labels (seeds 0 and 11, learned), 23 of 445 and 18 of 420 (built-in) and 1
         of 7 (photoreal), none of them more than 5 mm off, the accepted labels' p95 falling or
         within 0.06 mm. It is applied once, to the fits' own verdicts: repeated, it would wear
-        every run away from its ends.
+        every run away from its ends. A frame with a finger that the front end could not
+        prepare for a fit (the finger in one view only, no tip found:
+        :attr:`~autolabel.targets.FramePrep.front_failed`) counts as such a failed neighbour:
+        where a finger crosses a view's border, the frames beside are the ones whose masks end
+        at the border or stop short. On ``bench_raw.py --seed 12``'s sessions, with masks of a
+        network trained on 50 masks (``NetworkSegmenter.grow_above`` 0.3), it took the one
+        accepted label more than 5 mm off (6.1 mm, the first frame after the finger came back
+        into the top view) and 6 others (386 → 379 accepted, p95 1.66 → 1.50 mm); on seeds 0 and
+        14, 443 → 436 and 392 → 385 (p95 1.80 → 1.78 and 2.02 → 2.00 mm, none of the labels lost
+        more than 5 mm off); with the built-in segmenter (seed 0) 416 → 408, none more than 5 mm
+        off before or after. Replayed on the datasets (:func:`judge_track`).
     max_touch_error_mm, max_touch_height_mm : at a frame with a touch down, the label's
         contact point may lie at most this far from the touch on the screen (in its plane),
         and at most this far above or below the screen (:func:`touch_reasons`); None: not
@@ -511,7 +521,7 @@ class TrackJudgement:
 def judge_track(
     tips: np.ndarray, fitted: np.ndarray, failures: Sequence[str], ious: np.ndarray, tip_errors_px: np.ndarray,
     quality: QualitySettings = QualitySettings(), smooth: SmoothSettings = SmoothSettings(), fps: float = 30.0, *,
-    evidence: FrontEvidence | None = None,
+    evidence: FrontEvidence | None = None, front_failed: np.ndarray | None = None,
 ) -> TrackJudgement:
     """Check each fit, smooth the ones that pass, check each label: pure, over one track.
 
@@ -528,6 +538,9 @@ def judge_track(
     fps : the session's frame rate.
     evidence : the front end's, of the ``N`` frames (:class:`FrontEvidence`); None: not known,
         not checked.
+    front_failed : ``(N,)`` frames not up for a fit although the front end saw a finger (in one
+        view only, or without a tip): for ``quality.confirm_run_ends``, a failed neighbour like
+        a fit that failed its checks. None: none.
 
     Returns
     -------
@@ -562,9 +575,16 @@ def judge_track(
     k, m = quality.trend_half_window, quality.min_confirming
     if quality.confirm_run_ends:
         # Against the fits' own verdicts, once: repeated, it would wear every run away from its ends.
-        ends = np.flatnonzero(use & beside_a_failure(fitted, use, k))
-        for i in ends:
+        ends = use & beside_a_failure(fitted, use, k)
+        for i in np.flatnonzero(ends):
             reasons[i].append("unconfirmed: the nearest fitted frame before or after it failed its checks")
+        if front_failed is not None:
+            front_failed = np.asarray(front_failed, bool) & ~fitted
+            beside_front = use & ~ends & beside_a_failure(fitted | front_failed, use & ~front_failed, k)
+            for i in np.flatnonzero(beside_front):
+                reasons[i].append("unconfirmed: the nearest frame before or after it with a finger could not be "
+                                  "fitted (the front end failed there)")
+            ends |= beside_front
         use[ends] = False
     while m > 0:
         passed_around, failed_around = neighbour_verdicts(fitted, use, k)

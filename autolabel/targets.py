@@ -102,6 +102,8 @@ class FramePrep:
         images, all of it NaN where the frame cannot be fitted.
     touch_mm : ``(3,)`` the frame's touch on the screen, phone frame (mm); NaN where it has
         none (:class:`autolabel.touches.FrameTouches`).
+    front_failed : the front end saw a finger but could not prepare the frame for a fit (in
+        one view only, or no tip found): ``reason`` says which.
     """
 
     stem: str
@@ -115,6 +117,7 @@ class FramePrep:
     on_vertex: np.ndarray = field(default_factory=lambda: np.zeros(len(VIEWS), bool))
     evidence: FrontEvidence = field(default_factory=FrontEvidence)
     touch_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    front_failed: bool = False
 
 
 def prepare_frame(
@@ -144,11 +147,13 @@ def prepare_frame(
         return prep
     if any(empty.values()):
         prep.reason = "finger in one view only (" + ", ".join(v for v in VIEWS if empty[v]) + " empty)"
+        prep.front_failed = True
         return prep
     results, _ = detect_tips(masks, rig, hand, digit, mesh.length_mm, settings, hints)
     bad = [f"{v}: {r.reason}" for v, r in results.items() if not r.ok]
     if bad:
         prep.reason = "tip not found (" + "; ".join(bad) + ")"
+        prep.front_failed = True
         return prep
     skin, tip_not_skin, tip_width, finger_past_tip = (np.full(len(VIEWS), np.nan) for _ in range(4))
     for j, v in enumerate(VIEWS):

@@ -164,7 +164,8 @@ def judge_fits(session: Session, track: FittedFrames, settings) -> tuple[TrackJu
     quality = settings.quality.for_masks(segmented=not session.has_masks)
     tips = np.where(np.isfinite(track.loss)[:, None], track.tip, np.nan)
     verdict = judge_track(tips, fitted, failures, track.iou, tip_err, quality, settings.smooth,
-                          session.fps, evidence=FrontEvidence.stack([p.evidence for p in preps]))
+                          session.fps, evidence=FrontEvidence.stack([p.evidence for p in preps]),
+                          front_failed=np.array([p.front_failed for p in preps]))
     return verdict, fitted, tip_err
 
 

@@ -266,6 +266,40 @@ flat-noisy 35 → 37, 1.63 → 1.23; desk 10 → 10, 3.57 → 3.40; cluttered 8 
 the left thumbs' rows unchanged; 0 labels > 5 mm and 0 no-finger frames accepted before and
 after.
 
+The network's doubt (2026-12-25, this machine, the default code otherwise; each seed's own
+model, labelled again with it): seed 14's model came out with hold-out IoU 0.931 here, not
+0.890, and accepted 3 labels more than 5 mm off, not 12: a top mask stopping 16 px short of a
+fingertip over the screen (11.6 mm; the network gave the missing part 0.2–0.5), and a rear
+mask missing a thumb's shaded side at its first two frames (7.1 and 5.7 mm). The mean
+probability just past the 2D tip (outside the mask, a quarter of θ ahead) separated only the
+first (top 0.32 against a good maximum of 0.08; rear: good labels up to 0.55). Growing the
+masks by hysteresis (``NetworkSegmenter.grow_above``: pixels above the value join where they
+touch those above 0.5), accepted, median, p95 (mm), labels > 5 mm:
+
+==========  =====================  =====================  =====================
+grow_above  seed 14                seed 0                 seed 12
+==========  =====================  =====================  =====================
+0.5 (off)   389, 0.71, 2.33, **3**  432, 0.57, 1.73, 0     396, 0.66, 1.89, 0
+0.3         392, 0.67, 2.02, 0      443, 0.56, 1.80, 0     386, 0.58, 1.66, **1**
+0.2         —                       429, 0.53, 1.75, **1**  —
+0.1         414, 0.59, 2.19, **7**  —                      —
+==========  =====================  =====================  =====================
+
+Mean mask IoU over seed 14's 16 sessions (both views): 0.844 at 0.5, 0.853 at 0.25, 0.858 at
+0.1 (flat and noisy sessions +0.01–0.02). At 0.1 a desk thumb's rear mask grows down past its
+tip onto the knuckles (7 labels 5–13 mm off). Seed 12's label at 0.3 (6.1 mm) is the first
+frame after the finger comes back into the top view, whose fitted neighbour before it lay
+beyond the half window. Taken: ``grow_above`` 0.3, and a fit beside a frame whose finger the
+front end could not prepare (in one view only, or no tip) is unconfirmed like one beside a
+failed fit (``QualitySettings.confirm_run_ends``), replayed on the datasets: seed 12 386 →
+379, 0 labels > 5 mm, p95 1.50 mm; seed 14 392 → 385, p95 2.00; seed 0 443 → 436, p95 1.78.
+Labelled again with both, against neither: seed 0 432 → 436, median 0.57 → 0.56 mm, p95 1.73
+→ 1.73; seed 12 396 → 379, 0.66 → 0.57, 1.89 → 1.41; seed 14 389 → 385, 0.71 → 0.65, 2.33 →
+1.99, **3 → 0 labels > 5 mm**; 0 no-finger frames accepted throughout. The built-in segmenter
+(seed 0, the rule alone, replayed): 416 → 408 accepted, 0 labels > 5 mm before and after. The
+growth costs 0.16 ms a view (connected components on 256²). Not measured with it: the
+self-trained round and the photoreal scene.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 

@@ -237,17 +237,22 @@ def test_beside_a_pass_looks_at_the_nearest_fitted_frame_on_each_side():
     assert beside_a_pass(np.zeros(0, bool), np.zeros(0, bool), 5).shape == (0,)
 
 
-def test_the_ends_of_a_run_beside_failures_are_unconfirmed():
-    # 40 frames: fits fail at 20-24 (ray gap), none at 31-33 (out of view). With the rule on,
-    # 19 and 25 (the runs' ends next to the failures) go, and only they: it looks at the
-    # fits' own verdicts once, so 18 and 26 stay. 30 and 34 border frames without a fit: they stay.
+def _run_with_failures():
+    """40 frames on a line: fits that fail at 20-24 (their views' rays 14 mm apart), none at 31-33."""
     t = np.arange(40, dtype=np.float64)
     track = np.stack([t, 0.5 * t, 20 + 0 * t], axis=1)
     fitted = np.ones(40, bool)
     fitted[31:34] = False
     gaps = np.full(40, 1.0)
     gaps[20:25] = 14.0
-    args = (track, fitted, [""] * 40, np.full((40, 2), 0.9), np.full((40, 2), 1.0))
+    return (track, fitted, [""] * 40, np.full((40, 2), 0.9), np.full((40, 2), 1.0)), fitted, gaps
+
+
+def test_the_ends_of_a_run_beside_failures_are_unconfirmed():
+    # 40 frames: fits fail at 20-24 (ray gap), none at 31-33 (out of view). With the rule on,
+    # 19 and 25 (the runs' ends next to the failures) go, and only they: it looks at the
+    # fits' own verdicts once, so 18 and 26 stay. 30 and 34 border frames without a fit: they stay.
+    args, fitted, gaps = _run_with_failures()
     on = judge_track(*args, QualitySettings(confirm_run_ends=True), evidence=_gaps(gaps))
     assert np.flatnonzero(fitted & ~on.accepted).tolist() == [19, *range(20, 25), 25]
     assert on.reasons[19] == on.reasons[25] == [RUN_END]
@@ -257,6 +262,27 @@ def test_the_ends_of_a_run_beside_failures_are_unconfirmed():
     assert QualitySettings().for_masks(segmented=True).confirm_run_ends
     assert not QualitySettings().for_masks(segmented=False).confirm_run_ends
     assert not QualitySettings(confirm_run_ends_segmented=False).for_masks(segmented=True).confirm_run_ends
+
+
+def test_fits_beside_a_frame_the_front_end_could_not_prepare_are_unconfirmed():
+    # The same track: frames 31-33 without a fit. Where the front end saw a finger there (in one
+    # view only, say), 30 and 34 are at the ends of a run beside a failure; where there was no
+    # finger at all they stay. Only with the run-end rule, and a fit's own failure says so first.
+    args, fitted, gaps = _run_with_failures()
+    front = ~fitted
+    q = QualitySettings(confirm_run_ends=True)
+    on = judge_track(*args, q, evidence=_gaps(gaps), front_failed=front)
+    assert np.flatnonzero(fitted & ~on.accepted).tolist() == [19, *range(20, 25), 25, 30, 34]
+    assert on.reasons[30] == on.reasons[34] and "front end failed" in on.reasons[30][0]
+    assert on.reasons[19] == [RUN_END] and len(on.reasons[30]) == 1
+    assert on.reasons[31] == []                                      # not fitted: no verdict of its own
+    no_finger = judge_track(*args, q, evidence=_gaps(gaps), front_failed=np.zeros(40, bool))
+    assert np.flatnonzero(fitted & ~no_finger.accepted).tolist() == [19, *range(20, 25), 25]
+    off = judge_track(*args, QualitySettings(), evidence=_gaps(gaps), front_failed=front)
+    assert np.flatnonzero(fitted & ~off.accepted).tolist() == list(range(20, 25))
+    # A fitted frame marked as a front-end failure is a fit: its own verdict counts, once.
+    both = judge_track(*args, q, evidence=_gaps(gaps), front_failed=np.ones(40, bool))
+    assert both.accepted.tolist() == on.accepted.tolist()
 
 
 def test_nearest_fitted_frames_and_their_verdicts():

@@ -20,6 +20,7 @@ from autolabel.meshes import builtin
 from autolabel.quality import FrontEvidence, QualitySettings, quality_reasons
 from autolabel.session import open_session
 from autolabel.targets import _tip_width, prepare_frame
+from autolabel.tips import TipSettings
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,22 @@ def _with_flap(masks, images, tip, axis, colour):
     if tuple(colour) == (205, 205, 200):  # screen text: dark lines on light grey
         image[flap & (np.arange(image.shape[0])[:, None] % 3 == 0)] = (40, 40, 40)
     return {**masks, "top": masks["top"] | flap}, {**images, "top": image}
+
+
+def test_frames_the_front_end_cannot_prepare_are_marked(frame):
+    """A finger in one view only, or a tip not found, is the front end's failure; no finger is not."""
+    rig, stem, masks, _ = frame
+    mesh = builtin("index")
+    good = prepare_frame(stem, masks, rig, "right", "index", mesh)
+    assert not good.reason and not good.front_failed
+    empty = np.zeros_like(masks["top"])
+    one = prepare_frame(stem, {**masks, "top": empty}, rig, "right", "index", mesh)
+    assert one.reason.startswith("finger in one view only") and one.front_failed
+    ruleless = TipSettings(directions=[(k, d) for k, d in TipSettings().directions if k[0] != "top"])
+    tipless = prepare_frame(stem, masks, rig, "right", "index", mesh, ruleless)   # no rule says where its tip is
+    assert tipless.reason.startswith("tip not found") and tipless.front_failed
+    none = prepare_frame(stem, {v: empty for v in VIEWS}, rig, "right", "index", mesh)
+    assert none.reason == "no finger" and not none.front_failed
 
 
 def test_a_mask_past_the_finger_over_screen_text_is_caught(frame):
