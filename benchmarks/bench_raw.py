@@ -297,8 +297,15 @@ Labelled again with both, against neither: seed 0 432 → 436, median 0.57 → 0
 → 1.73; seed 12 396 → 379, 0.66 → 0.57, 1.89 → 1.41; seed 14 389 → 385, 0.71 → 0.65, 2.33 →
 1.99, **3 → 0 labels > 5 mm**; 0 no-finger frames accepted throughout. The built-in segmenter
 (seed 0, the rule alone, replayed): 416 → 408 accepted, 0 labels > 5 mm before and after. The
-growth costs 0.16 ms a view (connected components on 256²). Not measured with it: the
-self-trained round and the photoreal scene.
+growth costs 0.16 ms a view (connected components on 256²). What it costs: seed 12's
+cluttered right thumb 19 → 0 accepted (grown rear masks of IoU 0.66–0.69, the rest then
+unconfirmed). Photoreal (``--scenes photoreal --frames 24 --train-frames 24 --masks 100``; this
+machine's model, hold-out IoU 0.757 against 0.80–0.81 before): without the growth 5 labels
+accepted, **all 5 more than 5 mm off** (left thumb frames 2–6, 9–14 mm: masks short in both
+views, 2D tips 25–30 px off; the front-end rule changes nothing there); with it 0 accepted,
+0 wrong: frame 4's grown masks pass the both-views stop-short threshold (0.35 and 0.42 of
+what lies past the tips looks like the finger, against 0.32 and 0.37), and its neighbours go
+unconfirmed; a thin margin. Not measured with it: the self-trained round.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
