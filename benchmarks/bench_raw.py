@@ -305,7 +305,11 @@ accepted, **all 5 more than 5 mm off** (left thumb frames 2–6, 9–14 mm: mask
 views, 2D tips 25–30 px off; the front-end rule changes nothing there); with it 0 accepted,
 0 wrong: frame 4's grown masks pass the both-views stop-short threshold (0.35 and 0.42 of
 what lies past the tips looks like the finger, against 0.32 and 0.37), and its neighbours go
-unconfirmed; a thin margin. Not measured with it: the self-trained round.
+unconfirmed; a thin margin. One self-training round from seed 0's model (the 50 true masks
+beside the pseudo-masks, the front-end rule on; the round and the labels after it with masks
+grown or not): without the growth 425 → 479 accepted, median 0.53 mm, p95 1.73, 0 labels
+> 3 mm; with it 436 → 476, 0.51 mm, p95 1.97, 5 labels of 3–5 mm; 0 > 5 mm and 0 no-finger
+frames either way: after self-training the growth buys nothing here, and widens the tail.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
