@@ -300,10 +300,11 @@ Labelled again with both, against neither: seed 0 432 → 436, median 0.57 → 0
 growth costs 0.16 ms a view (connected components on 256²). What it costs: seed 12's
 cluttered right thumb 19 → 0 accepted (grown rear masks of IoU 0.66–0.69, the rest then
 unconfirmed). Photoreal (``--scenes photoreal --frames 24 --train-frames 24 --masks 100``; this
-machine's model, hold-out IoU 0.757 against 0.80–0.81 before): without the growth 5 labels
-accepted, **all 5 more than 5 mm off** (left thumb frames 2–6, 9–14 mm: masks short in both
-views, 2D tips 25–30 px off; the front-end rule changes nothing there); with it 0 accepted,
-0 wrong: frame 4's grown masks pass the both-views stop-short threshold (0.35 and 0.42 of
+machine's model, hold-out IoU 0.757 of its grown masks against 0.80–0.81 before, not grown:
+the hold-out IoU is of the masks the model makes): without the growth 5 labels accepted,
+**all 5 more than 5 mm off** (left thumb frames 2–6, 9–14 mm: masks short in both views, 2D
+tips 25–30 px off; the front-end rule changes nothing there); with it 0 accepted, 0 wrong:
+frame 4's grown masks pass the both-views stop-short threshold (0.35 and 0.42 of
 what lies past the tips looks like the finger, against 0.32 and 0.37), and its neighbours go
 unconfirmed; a thin margin. One self-training round from seed 0's model (the 50 true masks
 beside the pseudo-masks, the front-end rule on; the round and the labels after it with masks

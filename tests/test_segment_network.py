@@ -364,6 +364,12 @@ def test_fine_tuning_starts_from_the_given_model(trained, samples, tmp_path):
     tune = dataclasses.replace(SMALL, steps=3, learning_rate=1e-3, warmup_steps=1)
     tuned, tuned_report = train_segmenter(samples, tune, seed=1, start=model)
     fresh, fresh_report = train_segmenter(samples, tune, seed=1)
+    # It segments as the model it started from did.
+    options = dict(batch=2, refine_px=0, grow_above=0.5)
+    kept, _ = train_segmenter(samples, dataclasses.replace(tune, steps=1), seed=1,
+                              start=dataclasses.replace(model, **options))
+    assert {k: getattr(kept, k) for k in options} == options
+    assert (fresh.refine_px, fresh.grow_above) == (NetworkSegmenter.refine_px, NetworkSegmenter.grow_above)
     # Its first loss is about where the given model's training ended, far below a fresh start's.
     assert tuned_report.losses[0] < 0.7 * fresh_report.losses[0]
     assert tuned_report.holdout_iou > 0.6 > fresh_report.holdout_iou

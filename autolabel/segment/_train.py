@@ -453,7 +453,8 @@ def train_segmenter(
         seed give bit-identical weights.
     progress : print the loss now and then to stderr.
     start : a trained segmenter to fine-tune: its weights are the start instead of random
-        ones. Its architecture must be ``settings.network`` and it must know the samples' views.
+        ones. Its architecture must be ``settings.network`` and it must know the samples' views;
+        the model returned keeps its ``batch``, ``refine_px`` and ``grow_above``.
 
     Returns
     -------
@@ -491,7 +492,9 @@ def train_segmenter(
         if progress and (step + 1) % max(1, settings.steps // 10) == 0:
             print(f"step {step + 1}/{settings.steps}  loss {float(loss):.4f}  {time.perf_counter() - t0:.0f} s",
                   file=sys.stderr, flush=True)
-    model = NetworkSegmenter(net, settings.network, views)
+    # A fine-tuned model segments as its start did (batch, refine_px, grow_above); the hold-out IoU is of those masks.
+    model = (NetworkSegmenter(net, settings.network, views) if start is None
+             else dataclasses.replace(start, net=net, settings=settings.network, views=views))
     predicted = _holdout_masks(model, samples, hold)
     finger = {i: mask_iou(m, samples[i].mask) for i, m in predicted.items() if samples[i].mask.any()}
     marked = sum(bool(m.any()) for i, m in predicted.items() if i not in finger)
