@@ -579,8 +579,8 @@ def judge_track(
         for i in np.flatnonzero(ends):
             reasons[i].append("unconfirmed: the nearest fitted frame before or after it failed its checks")
         if front_failed is not None:
-            front_failed = np.asarray(front_failed, bool) & ~fitted
-            beside_front = use & ~ends & beside_a_failure(fitted | front_failed, use & ~front_failed, k)
+            # Not fitted, so never in ``use``: a failed neighbour wherever it stands nearest.
+            beside_front = use & ~ends & beside_a_failure(fitted | np.asarray(front_failed, bool), use, k)
             for i in np.flatnonzero(beside_front):
                 reasons[i].append("unconfirmed: the nearest frame before or after it with a finger could not be "
                                   "fitted (the front end failed there)")

@@ -50,8 +50,7 @@ from ._refine import refine_boundary
 
 __all__ = [
     "MODEL_FORMAT", "PRIOR_LOGIT", "NetworkSegmenter", "NetworkSettings", "UNet", "forward", "hysteresis_mask",
-    "load_segmenter",
-    "read_model_header", "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
+    "load_segmenter", "read_model_header", "resize_views", "save_segmenter", "weights_sha256", "write_session_masks",
 ]
 
 #: The ``format`` of the model files this version writes and reads.
@@ -286,8 +285,7 @@ def hysteresis_mask(probability: np.ndarray, low: float, high: float = 0.5) -> n
     n, labels = cv2.connectedComponents((probability > low).astype(np.uint8), connectivity=8)
     regions = np.asarray(labels, np.intp)
     keep = np.zeros(n, bool)
-    keep[regions[strong]] = True
-    keep[0] = False
+    keep[regions[strong]] = True  # never region 0 (at or below ``low``): strong pixels lie above it
     return keep[regions]
 
 
