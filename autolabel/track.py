@@ -29,6 +29,9 @@ from .targets import FramePrep, frame_targets, prepare_frame
 
 __all__ = ["FittedFrames", "SessionFits", "fit_frames", "judge_fits"]
 
+# One compiled call instead of a dozen eager ones per chunk.
+_rotations = jax.jit(lambda pose: pose.rotation)
+
 
 @dataclass
 class FittedFrames:
@@ -134,7 +137,7 @@ def fit_frames(
         out = jax.block_until_ready(fit_sequence(arrays, cams, frames, fs, lanes=lanes, run_length=run_length))
     with times("measure"):
         iou, tip_uv = measure_fits(out.pose, arrays, cams, frames.views, fs.silhouette)
-        R = np.asarray(out.pose.rotation, np.float64)
+        R = np.asarray(_rotations(out.pose), np.float64)
         tip = R @ np.asarray(mesh.tip, np.float64) + np.asarray(out.pose.translation, np.float64)
         # A refused frame keeps its start pose: no fit to show, judge or smooth.
         nan = np.where(refused, np.nan, 1.0)
