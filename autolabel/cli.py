@@ -105,13 +105,17 @@ def _model_out(args) -> Path:
 
 
 def _train_settings(args, base=None):
-    """Return ``base`` (default ``TrainSettings()``), with ``--steps`` where given."""
+    """Return ``base`` (default ``TrainSettings()``), with ``--steps`` and ``--group-norm`` where given."""
     import dataclasses
 
     from .segment import TrainSettings
 
     base = TrainSettings() if base is None else base
-    return base if args.steps is None else dataclasses.replace(base, steps=args.steps)
+    if args.steps is not None:
+        base = dataclasses.replace(base, steps=args.steps)
+    if getattr(args, "group_norm", None) is not None:
+        base = dataclasses.replace(base, network=dataclasses.replace(base.network, group_norm=args.group_norm))
+    return base
 
 
 def cmd_segment_train(args) -> int:
@@ -365,6 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, help="optimiser steps (default: TrainSettings.steps)")
     t.add_argument("--seed", type=int, default=0, help="initial weights and augmentation")
     t.add_argument("--max-masks", type=int, help="train on at most this many masks, spread evenly over the sessions")
+    t.add_argument("--group-norm", type=int, metavar="G",
+                   help="normalise the network's features in groups of G channels (NetworkSettings.group_norm; "
+                        "default none): fits scenes that a plain network underfits more closely, given masks enough")
     t.add_argument("--force", action="store_true", help="overwrite --out")
     t.set_defaults(func=cmd_segment_train)
     t = seg.add_parser("apply", help="write a session's masks with a trained segmenter",

@@ -242,7 +242,8 @@ def test_a_bug_is_not_reported_as_bad_input(monkeypatch):
 def segmenter_model(session, tmp_path_factory):
     """``autolabel segment train SESSION --out MODEL``: 2 steps on 8 masks (a wiring check, not a model)."""
     model = tmp_path_factory.mktemp("segment") / "finger.npz"
-    proc = _ok(autolabel("segment", "train", session.path, "--out", model, "--steps", 2, "--max-masks", 8, "--quiet"))
+    proc = _ok(autolabel("segment", "train", session.path, "--out", model, "--steps", 2, "--max-masks", 8,
+                         "--group-norm", 4, "--quiet"))
     return model, proc
 
 
@@ -268,6 +269,7 @@ def test_segment_train_writes_a_model_and_reports_held_out_iou(segmenter_model):
     assert int(m.group(1)) + int(m.group(4)) + int(m.group(6)) == 8 and int(m.group(5)) <= int(m.group(6))
     header = read_model_header(model)
     assert header["format"] == MODEL_FORMAT and header["views"] == ["rear", "top"]
+    assert header["architecture"]["group_norm"] == 4
     assert header["training"]["n_masks"] == int(m.group(1)) and header["training"]["settings"]["steps"] == 2
     # An existing --out is refused before training.
     line = _error_line(autolabel("segment", "train", model.parent, "--out", model, "--steps", 2))

@@ -13,6 +13,7 @@ import json
 import zipfile
 
 import cv2
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -68,9 +69,9 @@ def trained(samples):
     return train_segmenter(samples, SMALL, seed=0)
 
 
-def _untrained(size=32, channels=(4, 8), views=("rear", "top"), batch=4) -> NetworkSegmenter:
-    net = UNet(3 + len(views), channels, key=jax.random.PRNGKey(1))
-    return NetworkSegmenter(net, NetworkSettings(size, channels), views, batch=batch)
+def _untrained(size=32, channels=(4, 8), views=("rear", "top"), batch=4, group_norm=0) -> NetworkSegmenter:
+    net = UNet(3 + len(views), channels, group_norm, key=jax.random.PRNGKey(1))
+    return NetworkSegmenter(net, NetworkSettings(size, channels, group_norm), views, batch=batch)
 
 
 def _weights(model: NetworkSegmenter) -> list[np.ndarray]:
@@ -144,6 +145,24 @@ def test_network_settings_are_checked():
         NetworkSettings(30, (4, 8, 16))
     with pytest.raises(SettingsError, match="channels"):
         NetworkSettings(32, (4,))
+    with pytest.raises(SettingsError, match="group_norm"):
+        NetworkSettings(32, (4, 6), group_norm=4)
+
+
+def test_group_norm_makes_the_logits_blind_to_a_convolution_s_scale():
+    # Normalised after each convolution, the network's output does not change when one convolution's
+    # weights and bias are scaled (up to GroupNorm's eps); without the normalisation it does.
+    x = jax.random.uniform(jax.random.PRNGKey(2), (5, 32, 32))
+    for group_norm, changes in ((4, False), (0, True)):
+        net = UNet(5, (4, 8), group_norm, key=jax.random.PRNGKey(1))
+        scaled = eqx.tree_at(lambda n: (n.down[0].first.weight, n.down[0].first.bias), net,
+                             (3.0 * net.down[0].first.weight, 3.0 * net.down[0].first.bias + 0.5))
+        a, b = np.asarray(net(x)), np.asarray(scaled(x))
+        assert np.abs(a).max() > 0.1
+        if changes:
+            assert np.abs(a - b).max() > 1e-2
+        else:
+            np.testing.assert_allclose(a, b, atol=1e-3)
 
 
 # ----------------------------------------------------------------------------- model files
@@ -159,7 +178,7 @@ def test_save_load_round_trip_gives_identical_predictions(trained, samples, tmp_
         np.testing.assert_array_equal(a, b)
     header = read_model_header(path)
     assert header["format"] == MODEL_FORMAT
-    assert header["architecture"] == {"input_size": 64, "channels": [8, 16]}
+    assert header["architecture"] == {"input_size": 64, "channels": [8, 16], "group_norm": 0}
     assert header["views"] == ["rear", "top"]
     assert header["training"]["n_masks"] == report.n_train and header["training"]["seed"] == 0
     assert from_dict(TrainSettings, header["training"]["settings"]) == SMALL
@@ -233,6 +252,25 @@ def test_bad_model_files_are_named_errors(case, message, tmp_path):
     with pytest.raises(ModelError, match=message) as info:
         load_segmenter(path)
     assert str(path) in str(info.value)
+
+
+def test_a_model_file_from_before_group_norm_loads_without_it(tmp_path):
+    plain = _untrained(group_norm=0)
+    path = _rewrite(save_segmenter(plain, tmp_path / "new.npz"), tmp_path / "old.npz",
+                    lambda h: h["architecture"].pop("group_norm"))
+    loaded = load_segmenter(path)
+    assert loaded.settings.group_norm == 0
+    images = np.random.default_rng(0).integers(0, 256, (2, 40, 40, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(loaded.probabilities(images, "top"), plain.probabilities(images, "top"))
+    # A normalised network's file whose header lost the setting: its weights no longer match the hash.
+    path = _rewrite(save_segmenter(_untrained(group_norm=4), tmp_path / "gn.npz"), tmp_path / "gn_old.npz",
+                    lambda h: h["architecture"].pop("group_norm"))
+    with pytest.raises(ModelError, match="SHA-256"):
+        load_segmenter(path)
+    normed = _untrained(group_norm=4)
+    loaded = load_segmenter(save_segmenter(normed, tmp_path / "gn2.npz"))
+    assert loaded.settings.group_norm == 4
+    np.testing.assert_array_equal(loaded.probabilities(images, "top"), normed.probabilities(images, "top"))
 
 
 def test_a_truncated_file_is_refused_at_any_length(tmp_path):

@@ -2,9 +2,10 @@
 
 The paper fine-tunes BASNet on a few hundred hand-drawn masks. Here a U-Net (Ronneberger et
 al., MICCAI 2015) of about 120 thousand parameters plays that part, small enough to train
-on two CPU cores in minutes: per level two 3 × 3 convolutions with ReLU, then 2 × 2 max
-pooling; back up by bilinear 2× upsampling, concatenation with the encoder's features of
-that scale and two convolutions; a 1 × 1 convolution gives one logit per pixel.
+on two CPU cores in minutes: per level two 3 × 3 convolutions with ReLU (group-normalised
+where ``NetworkSettings.group_norm`` asks), then 2 × 2 max pooling; back up by bilinear 2×
+upsampling, concatenation with the encoder's features of that scale and two such
+convolutions; a 1 × 1 convolution gives one logit per pixel.
 
 Input: a view image ``(H, W, 3)`` ``uint8`` RGB resized to ``input_size²`` with
 ``cv2.INTER_AREA`` (the same resize in training and inference), scaled to about unit range,
@@ -73,14 +74,28 @@ class NetworkSettings:
         ``input_size``, most of the view. ``(8, 16, 32)`` (30 k parameters, ~44 px) trains
         as fast, but on raw sessions its masks stopped short of the tip over skin-toned app
         content more often, and the fit followed them (``benchmarks/bench_raw.py``).
+    group_norm : channels per group of a group normalisation after every 3 × 3 convolution
+        (Wu and He, ECCV 2018), before its ReLU; 0: none. The network then fits its training
+        masks more closely: on the photoreal scene (100 masks, 600 steps) hold-out IoU
+        0.757 → 0.867 with 4, the test sessions' mask IoU 0.55–0.79 → 0.66–0.84 and 0 → 18
+        of 72 finger frames accepted (1 label > 5 mm); but on the flat, desk and cluttered
+        scenes of ``bench_raw.py --seed 0`` (50 masks) hold-out IoU 0.907 → 0.925 while the
+        test sessions' desk and cluttered masks got worse (desk thumbs 0.91 / 0.83 → 0.78 /
+        0.79) and 0 → 5 labels > 5 mm were accepted (6 with the first level left
+        unnormalised). So it is off by default: for scenes that a plain network underfits,
+        with masks enough of them.
     """
 
     input_size: int = 128
     channels: tuple[int, ...] = (8, 16, 32, 64)
+    group_norm: int = 0
 
     def __post_init__(self):
         if len(self.channels) < 2 or any(c < 1 for c in self.channels):
             raise SettingsError(f"NetworkSettings.channels: need at least two positive counts, got {self.channels}")
+        if self.group_norm < 0 or (self.group_norm and any(c % self.group_norm for c in self.channels)):
+            raise SettingsError(f"NetworkSettings.group_norm: 0, or a divisor of every channel count "
+                                f"{self.channels}, got {self.group_norm}")
         step = 2 ** (len(self.channels) - 1)
         if self.input_size < 2 * step or self.input_size % step:
             raise SettingsError(f"NetworkSettings.input_size: must be a multiple of {step} (one per pooling) "
@@ -100,18 +115,27 @@ def _he_conv(c_in: int, c_out: int, key: jax.Array) -> eqx.nn.Conv2d:
 
 
 class _Block(eqx.Module):
-    """Two 3 × 3 convolutions with ReLU: ``(c_in, h, w) -> (c_out, h, w)``."""
+    """Two 3 × 3 convolutions, each with group normalisation (``group_norm`` channels a group; 0: none) and ReLU.
+
+    ``(c_in, h, w) -> (c_out, h, w)``.
+    """
 
     first: eqx.nn.Conv2d
     second: eqx.nn.Conv2d
+    norms: tuple[eqx.nn.GroupNorm, eqx.nn.GroupNorm] | None
 
-    def __init__(self, c_in: int, c_out: int, *, key: jax.Array):
+    def __init__(self, c_in: int, c_out: int, group_norm: int, *, key: jax.Array):
         k1, k2 = jax.random.split(key)
         self.first = _he_conv(c_in, c_out, k1)
         self.second = _he_conv(c_out, c_out, k2)
+        groups = c_out // group_norm if group_norm else 0
+        self.norms = (eqx.nn.GroupNorm(groups, c_out), eqx.nn.GroupNorm(groups, c_out)) if groups else None
 
     def __call__(self, x: Float[Array, "c h w"]) -> Float[Array, "d h w"]:
-        return jax.nn.relu(self.second(jax.nn.relu(self.first(x))))
+        for k, conv in enumerate((self.first, self.second)):
+            x = conv(x)
+            x = jax.nn.relu(x if self.norms is None else self.norms[k](x))
+        return x
 
 
 class UNet(eqx.Module):
@@ -121,6 +145,7 @@ class UNet(eqx.Module):
     ----------
     in_channels : 3 colour channels plus one per view.
     channels : :attr:`NetworkSettings.channels`.
+    group_norm : :attr:`NetworkSettings.group_norm`.
     key : PRNG key of the initial weights (He-normal convolutions, :func:`_he_conv`).
     """
 
@@ -129,12 +154,13 @@ class UNet(eqx.Module):
     up: tuple[_Block, ...]
     head: eqx.nn.Conv2d
 
-    def __init__(self, in_channels: int, channels: Sequence[int], *, key: jax.Array):
-        c = tuple(int(x) for x in channels)
+    def __init__(self, in_channels: int, channels: Sequence[int], group_norm: int = NetworkSettings.group_norm, *,
+                 key: jax.Array):
+        c, g = tuple(int(x) for x in channels), int(group_norm)
         keys = jax.random.split(key, 2 * len(c))
-        self.down = tuple(_Block(a, b, key=k) for a, b, k in zip((in_channels, *c[:-2]), c[:-1], keys, strict=False))
-        self.bottom = _Block(c[-2], c[-1], key=keys[len(c) - 1])
-        self.up = tuple(_Block(c[i + 1] + c[i], c[i], key=keys[len(c) + i]) for i in range(len(c) - 1))
+        self.down = tuple(_Block(a, b, g, key=k) for a, b, k in zip((in_channels, *c[:-2]), c[:-1], keys, strict=False))
+        self.bottom = _Block(c[-2], c[-1], g, key=keys[len(c) - 1])
+        self.up = tuple(_Block(c[i + 1] + c[i], c[i], g, key=keys[len(c) + i]) for i in range(len(c) - 1))
         head = eqx.nn.Conv2d(c[0], 1, 1, key=keys[-1])
         # Start at the finger's prior instead of 0.5 everywhere (as RetinaNet does, Lin et al.
         # 2017): the finger covers a few per cent of a view, and the first steps then learn
@@ -424,7 +450,8 @@ def load_segmenter(path: str | os.PathLike, batch: int = 8, refine_px: int = 3,
     training = header.get("training", {})
     if not isinstance(training, dict):
         raise ModelError(f"{path}: 'training' must be a JSON object, got {type(training).__name__}")
-    shapes = eqx.filter_eval_shape(UNet, 3 + len(views), settings.channels, key=jax.random.PRNGKey(0))
+    shapes = eqx.filter_eval_shape(UNet, 3 + len(views), settings.channels, settings.group_norm,
+                                   key=jax.random.PRNGKey(0))
     paths, treedef = jax.tree_util.tree_flatten_with_path(shapes)
     leaves = []
     for key_path, spec in paths:

@@ -474,7 +474,7 @@ def train_segmenter(
     train, hold = holdout_split(samples, settings.holdout, settings.holdout_run)
     size = settings.network.input_size
     net = start.net if start is not None else UNet(3 + len(views), settings.network.channels,
-                                                    key=jax.random.PRNGKey(seed))
+                                                    settings.network.group_norm, key=jax.random.PRNGKey(seed))
     opt_state = _optimiser(settings.clip_norm).init(eqx.filter(net, eqx.is_array))
     eye = np.eye(len(views), dtype=np.float32)
     dice_weight = jnp.float32(settings.dice_weight)
