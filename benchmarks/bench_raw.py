@@ -27,7 +27,7 @@ tip error (median, p95), accepted labels more than 5 mm off, no-finger frames ac
 seconds per frame of the whole labelling (preprocessing and segmentation included).
 
     python benchmarks/bench_raw.py [--frames 48] [--scenes flat,desk] [--combos right-index]
-                                   [--segmenters built-in,learned,self-trained] [--masks 50]
+                                   [--segmenters built-in,learned,self-trained] [--masks 50] [--group-norm G]
     python benchmarks/bench_raw.py --scenes photoreal --frames 24 --train-frames 24
 
 Measured (2-core CPU, 48 frames, 256 px). Built-in, all 16 sessions: flat IoU 0.96–0.97,
@@ -312,6 +312,24 @@ grown or not): without the growth 425 → 479 accepted, median 0.53 mm, p95 1.73
 > 3 mm; with it 436 → 476, 0.51 mm, p95 1.97, 5 labels of 3–5 mm; 0 > 5 mm and 0 no-finger
 frames either way: after self-training the growth buys nothing here, and widens the tail.
 
+Group normalisation in the U-Net (2026-12-25, ``--group-norm 4``: ``NetworkSettings.group_norm``,
+groups of 4 channels after every convolution; the kept sessions and training masks of the
+runs above, this machine). Photoreal (100 masks): hold-out IoU 0.757 → 0.867 (rear 0.91, top
+0.85), the test sessions' mask IoU 0.69 / 0.79 / 0.55 / 0.62 → 0.82 / 0.84 / 0.66 / 0.66
+(right and left index, right and left thumb), **0 → 18 of 72** finger frames accepted (both
+indexes 50 %, the thumbs none: their masks still stop short or lose the rim), median 1.49 and
+1.61 mm, but **1 label > 5 mm** (5.5 mm: the rear mask runs 8 px past the tip of a finger
+hovering 20 mm above the glossy screen, at the first frames after it enters, and three
+neighbours 3.8–4.8 mm off with it); 1.26× the training time (389 against 309 s). One
+self-training round from it: 15 accepted, **0 > 5 mm**, mask IoU 0.73–0.85 (thumbs 0.73 and
+0.79), medians 0.75 and 1.40 mm; a second round: 15, mask IoU 0.78–0.86, **1 > 5 mm**. Seed 0
+(50 masks of the flat, desk and cluttered scenes): hold-out IoU 0.907 → 0.925 but the test
+sessions' masks worse where the background is skin-toned (desk thumbs 0.91 / 0.83 → 0.78 /
+0.79, desk right index 0.95 → 0.88) and **0 → 5 labels > 5 mm** (cluttered left thumb 2, desk
+right thumb 3); the first level left unnormalised: hold-out 0.904, **6** (cluttered). The
+normalised network fits its training masks more closely (as 1,500 steps did above) and
+generalises worse from 50 masks of other sessions; it stays off by default.
+
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
 
@@ -452,6 +470,8 @@ def main(argv=None) -> int:
                     "each (default: those of --scenes, as a user trains on masks of their own setup)")
     ap.add_argument("--train-frames", type=int, default=48, help="frames a training session")
     ap.add_argument("--steps", type=int, default=TrainSettings().steps, help="its training steps")
+    ap.add_argument("--group-norm", type=int, default=TrainSettings().network.group_norm,
+                    help="its NetworkSettings.group_norm (0: none)")
     ap.add_argument("--size", type=int, default=256, help="view size in px")
     ap.add_argument("--spp", type=int, default=16, help="photoreal samples per pixel")
     ap.add_argument("--seed", type=int, default=0)
@@ -474,7 +494,8 @@ def main(argv=None) -> int:
     if "built-in" in wanted:
         print_rows("built-in segmenter", _pass(truths, tmp / "builtin.parquet", None))
     if "learned" in wanted or "self-trained" in wanted:
-        train = dataclasses.replace(TrainSettings(), steps=args.steps)
+        network = dataclasses.replace(TrainSettings().network, group_norm=args.group_norm)
+        train = dataclasses.replace(TrainSettings(), steps=args.steps, network=network)
         samples = training_samples(args.masks, trained_on, args.train_frames, args.size, tmp / "train", args.spp)
         model, report = train_segmenter(samples, train, seed=args.seed)
         if args.keep:
