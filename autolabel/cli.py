@@ -402,6 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--min-iou", type=float, default=0.75, help="silhouette agreement a pseudo-mask needs")
     t.add_argument("--steps", type=int, help="optimiser steps per round (default: TrainSettings.steps, or "
                    "SelfTrainSettings.tune.steps where a round fine-tunes a model)")
+    t.add_argument("--group-norm", type=int, metavar="G",
+                   help="as 'segment train --group-norm', for the network the first round trains without "
+                        "--segmenter (a model fine-tuned keeps its own architecture)")
     t.add_argument("--work", help="folder for the rounds' datasets (default: next to --out)")
     t.add_argument("--seed", type=int, default=0, help="training seed (round k uses seed + k)")
     t.add_argument("--force", action="store_true", help="overwrite --out")

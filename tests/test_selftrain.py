@@ -18,7 +18,14 @@ from autolabel.conventions import VIEWS
 from autolabel.datasets import load
 from autolabel.errors import SessionError, SettingsError
 from autolabel.label import label_sessions
-from autolabel.segment import NetworkSegmenter, NetworkSettings, TrainSettings, mask_iou, train_segmenter
+from autolabel.segment import (
+    NetworkSegmenter,
+    NetworkSettings,
+    TrainSettings,
+    load_segmenter,
+    mask_iou,
+    train_segmenter,
+)
 from autolabel.selftrain import SelfTrainSettings, pseudo_masks, self_train
 
 pytestmark = pytest.mark.slow
@@ -90,10 +97,11 @@ def test_self_train_command(labelled, tmp_path, capsys):
     model = tmp_path / "model.npz"
     masked = synth.make_session(tmp_path / "masked", "right", "index", "tap", 4, rgb=True, seed=0)
     argv = ["segment", "self-train", str(truth.path), "--out", str(model), "--steps", "2", "--quiet",
-            "--masks", str(masked.path), "--max-masks", "6"]
+            "--masks", str(masked.path), "--max-masks", "6", "--group-norm", "4"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert model.exists() and "round 0:" in out and "trained on" in out and "pseudo-masks and 6 true masks" in out
+    assert load_segmenter(model).settings.group_norm == 4
     assert (tmp_path / "model-rounds" / "round0.parquet").exists()
     assert main(argv) == 1 and "exists already" in capsys.readouterr().err  # no silent overwrite
     with pytest.raises(SettingsError, match="min_iou"):
