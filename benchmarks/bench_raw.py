@@ -326,9 +326,12 @@ self-training round from it: 15 accepted, **0 > 5 mm**, mask IoU 0.73–0.85 (th
 (50 masks of the flat, desk and cluttered scenes): hold-out IoU 0.907 → 0.925 but the test
 sessions' masks worse where the background is skin-toned (desk thumbs 0.91 / 0.83 → 0.78 /
 0.79, desk right index 0.95 → 0.88) and **0 → 5 labels > 5 mm** (cluttered left thumb 2, desk
-right thumb 3); the first level left unnormalised: hold-out 0.904, **6** (cluttered). The
-normalised network fits its training masks more closely (as 1,500 steps did above) and
-generalises worse from 50 masks of other sessions; it stays off by default.
+right thumb 3; 384 accepted against 436, median 0.61 against 0.56 mm, p95 3.18 against 1.73);
+the first level left unnormalised: hold-out 0.904, **6** (cluttered), 390 accepted. One
+self-training round from the normalised model: 458 accepted, median 0.52 mm, p95 2.41, **4 >
+5 mm** (cluttered right thumb; the plain model's round above: 479, 1.73, 0). The normalised
+network fits its training masks more closely (as 1,500 steps did above) and generalises
+worse from 50 masks of other sessions; it stays off by default.
 
 ``--keep DIR`` keeps the sessions, datasets and models for a look.
 """
