@@ -12,7 +12,7 @@ The per-stage table comes from :func:`autolabel.label.label_sessions` in this pr
 ms per frame in each stage.
 
     python benchmarks/bench_label.py [--short 64] [--long 330] [--baseline DIR] [--jobs default,1] [--repeat 1]
-                                      [--noise | --raw SCENE]
+                                      [--noise | --raw SCENE] [--fit-cost]
 
 With ``--raw SCENE`` the sessions are raw frames (:func:`autolabel.synth.make_raw_session`,
 e.g. ``desk``: a wooden desk, the rest of the hand, a shadow), which the CLI cuts into views
@@ -94,11 +94,24 @@ rescoring the hypotheses after a usable fit (``rescore_margin=1e9``) changed not
 measurable (fit 57.3 and 50.1 against 52.2 and 54.3 ms). Tips 19–22 ms a frame: starting
 ``detect_tips``' second pass from the first pass's tip took 17.3 against 19.1 ms but moved
 one rear tip of 320 by 5.3 px (1.6 → 3.9 px from the truth), so it was not taken.
+
+The floor of that (2026-12-25, 2d141bf and after, a 96-frame session with masks, the method of
+``--fit-cost``: ``fit_frames`` warm, the solver's step limit varied): ``max_steps`` 1 / 2 / 3
+/ 15 gave 1.14 / 2.17 / 3.25 / 6.06 solver evaluations a fitted frame (the first evaluates the
+start: 5 updates by default) and 17.8 / 21.1 / 33.9 / 57.2 ms a frame; the line through them,
+**8.4 ms per evaluation** (residuals and Jacobian of both views) and 6.1 ms a frame besides.
+The fit alone at 100 frames/s would need 10 ms a frame: one evaluation and a bit, on this
+CPU. Lanes do not help on it (the same session, ``lanes`` 2 and 4: the fit 1.6× and 1.7×
+slower; under ``vmap`` the skipped branches run). End to end the same day, ``--short 64
+--long 256 --repeat 3``: 15.63 frames/s with the defaults (rounds 15.41–22.06; a single
+round had given 30.5, its short run slow), 10.70 with ``--jobs 1``; in this process fit 59.0
+ms a frame (65 %), tips 18.1, masks 5.4, targets 3.3, measure 2.7, write 1.7.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -111,8 +124,12 @@ import jax
 import numpy as np
 
 from autolabel import synth
+from autolabel._progress import StageTimes
 from autolabel.cache import usable_cores
 from autolabel.label import LabelSettings, RunSettings, label_sessions
+from autolabel.meshes import builtin
+from autolabel.session import MaskSource, open_session
+from autolabel.track import fit_frames
 
 TARGET_FPS = 50.0
 
@@ -152,6 +169,34 @@ def marginal(short: Path, long: Path, n_short: int, n_long: int, tmp: Path, pyth
     return (n_long - n_short) / (t_long - t_short), t_short, t_long
 
 
+def fit_cost(session: Path, settings: LabelSettings, limits=(1, 2, 3)) -> None:
+    """Print the fit stage's ms a frame against the solver's step limit, and the line through them.
+
+    Each limit's fit (:func:`autolabel.track.fit_frames`, the session's masks) is timed after a
+    first, compiling call. The slope is the cost of one solver evaluation (the residuals and
+    their Jacobian at one pose, both views), the intercept what a frame costs besides.
+    """
+    s = open_session(session)
+    masks, problems = MaskSource(s, None).masks(s.stems)
+    mesh, solver = builtin(s.digit), settings.fit.solver
+    rows = []
+    for limit in (*limits, solver.max_steps):
+        fit = dataclasses.replace(settings.fit, solver=dataclasses.replace(solver, max_steps=limit))
+        st = dataclasses.replace(settings, fit=fit)
+        fit_frames(s, s.stems, masks, mesh, st, problems)
+        times = StageTimes()
+        out = fit_frames(s, s.stems, masks, mesh, st, problems, times=times)
+        fitted = out.steps > 0
+        rows.append((limit, float(out.steps[fitted].mean()), 1e3 * times.seconds["fit"] / len(s.stems)))
+    evals, ms = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+    per_eval, rest = np.polyfit(evals, ms, 1)
+    print(f"\nthe fit against the solver's step limit ({len(s.stems)} frames, one process):")
+    for limit, e, m in rows:
+        print(f"  max_steps {limit:3d}: {e:5.2f} solver evaluations a fitted frame, fit {m:7.2f} ms/frame")
+    print(f"  line: {per_eval:.2f} ms per evaluation + {rest:.2f} ms a frame besides; at the default's "
+          f"{evals[-1]:.2f} evaluations, the fit alone {1e3 / ms[-1]:.1f} frames/s in one process")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--short", type=int, default=64, help="frames of the short session")
@@ -170,6 +215,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds; each times every row once, in turn, so that drifts of the machine's speed hit "
                          "all rows alike (the median is reported)")
+    ap.add_argument("--fit-cost", action="store_true",
+                    help="also time the fit against the solver's step limit (fit_cost): the cost of one solver "
+                         "evaluation and of the rest of a frame")
     args = ap.parse_args(argv)
     jobs = [None if j == "default" else int(j) for j in args.jobs.split(",")]
     # A session is split between workers only in pieces of at least this many frames; a short session
@@ -225,6 +273,8 @@ def main(argv=None) -> int:
         total += seconds
         print(f"  {stage:10s} {1e3 * seconds / n:8.2f} ms/frame  {100 * seconds / rep.seconds:5.1f} %")
     print(f"  {'(other)':10s} {1e3 * (rep.seconds - total) / n:8.2f} ms/frame")
+    if args.fit_cost:
+        fit_cost(long, LabelSettings())
     fps = max(rates[name] for name, path, _ in rows if path is None)
     verdict = "met" if fps >= TARGET_FPS else "NOT met"
     print(f"\nend to end {fps:.1f} frames/s against a target of {TARGET_FPS:.0f}: {verdict}")
