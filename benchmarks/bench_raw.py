@@ -322,7 +322,11 @@ indexes 50 %, the thumbs none: their masks still stop short or lose the rim), me
 hovering 20 mm above the glossy screen, at the first frames after it enters, and three
 neighbours 3.8–4.8 mm off with it); 1.26× the training time (389 against 309 s). One
 self-training round from it: 15 accepted, **0 > 5 mm**, mask IoU 0.73–0.85 (thumbs 0.73 and
-0.79), medians 0.75 and 1.40 mm; a second round: 15, mask IoU 0.78–0.86, **1 > 5 mm**. Seed 0
+0.79), medians 0.75 and 1.40 mm; a second round: 15, mask IoU 0.78–0.86, **1 > 5 mm**. On all 192
+masks of the training sessions instead of 100: plain hold-out 0.855, 22 accepted, **4 > 5 mm**
+(right thumb, 6.5–7.0 mm: its rear mask runs on past the tip onto the hand behind it, 14–16 px,
+and both views follow);
+normalised 0.870, 9 accepted (the left index, 0.78 mm median), 0 > 5 mm. Seed 0
 (50 masks of the flat, desk and cluttered scenes): hold-out IoU 0.907 → 0.925 but the test
 sessions' masks worse where the background is skin-toned (desk thumbs 0.91 / 0.83 → 0.78 /
 0.79, desk right index 0.95 → 0.88) and **0 → 5 labels > 5 mm** (cluttered left thumb 2, desk
