@@ -113,7 +113,7 @@ def _train_settings(args, base=None):
     base = TrainSettings() if base is None else base
     if args.steps is not None:
         base = dataclasses.replace(base, steps=args.steps)
-    if getattr(args, "group_norm", None) is not None:
+    if args.group_norm is not None:
         base = dataclasses.replace(base, network=dataclasses.replace(base.network, group_norm=args.group_norm))
     return base
 

@@ -122,14 +122,13 @@ class _Block(eqx.Module):
 
     first: eqx.nn.Conv2d
     second: eqx.nn.Conv2d
-    norms: tuple[eqx.nn.GroupNorm, eqx.nn.GroupNorm] | None
+    norms: tuple[eqx.nn.GroupNorm, ...] | None
 
     def __init__(self, c_in: int, c_out: int, group_norm: int, *, key: jax.Array):
         k1, k2 = jax.random.split(key)
         self.first = _he_conv(c_in, c_out, k1)
         self.second = _he_conv(c_out, c_out, k2)
-        groups = c_out // group_norm if group_norm else 0
-        self.norms = (eqx.nn.GroupNorm(groups, c_out), eqx.nn.GroupNorm(groups, c_out)) if groups else None
+        self.norms = tuple(eqx.nn.GroupNorm(c_out // group_norm, c_out) for _ in range(2)) if group_norm else None
 
     def __call__(self, x: Float[Array, "c h w"]) -> Float[Array, "d h w"]:
         for k, conv in enumerate((self.first, self.second)):
